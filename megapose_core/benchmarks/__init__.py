@@ -1,0 +1,1 @@
+"""Benchmarks behind megapose-bench (each returns a JSON-able dict)."""

@@ -1,0 +1,39 @@
+"""``megapose-bench``: speed and memory benchmarks that print one JSON line (never timed tests).
+
+Each sub-command lives in ``megapose_core/benchmarks/<name>.py`` as ``add_arguments(parser)`` and
+``run(args) -> dict``; this module only dispatches and prints.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+
+BENCHMARKS = {
+    "render": "megapose_core.benchmarks.render",
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="megapose-bench", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="benchmark", required=True)
+    modules = {}
+    for name, module_name in BENCHMARKS.items():
+        module = importlib.import_module(module_name)
+        modules[name] = module
+        p = sub.add_parser(name, help=(module.__doc__ or name).strip().splitlines()[0])
+        p.add_argument("--json", action="store_true", help="print only the JSON result line")
+        module.add_arguments(p)
+    args = parser.parse_args(argv)
+    result = modules[args.benchmark].run(args)
+    line = json.dumps(result, sort_keys=True)
+    if not args.json:
+        for key, value in sorted(result.items()):
+            print(f"{key:>24}: {value}", file=sys.stderr)
+    print(line)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

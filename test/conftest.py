@@ -1,0 +1,49 @@
+"""Shared fixtures: the real data and golden references live in ../shared (read-only)."""
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("MEGAPOSE_SHARED_DIR", REPO.parent / "shared"))
+GOLDEN = SHARED / "golden" / "official_stages"
+LMO = SHARED / "data" / "lmo"
+
+torch.set_num_threads(int(os.environ.get("MEGAPOSE_TEST_THREADS", "2")))
+
+
+def _require(path: Path) -> Path:
+    if not path.exists():
+        pytest.fail(f"test data missing: {path} (set MEGAPOSE_SHARED_DIR to the shared/ folder)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def shared_dir() -> Path:
+    return _require(SHARED)
+
+
+@pytest.fixture(scope="session")
+def golden_dir() -> Path:
+    return _require(GOLDEN)
+
+
+@pytest.fixture(scope="session")
+def lmo_dir() -> Path:
+    return _require(LMO)
+
+
+@pytest.fixture(scope="session")
+def golden():
+    """golden('crops') -> dict of the arrays of official_stages/crops.npz."""
+    cache = {}
+
+    def load(name: str) -> dict:
+        if name not in cache:
+            with np.load(_require(GOLDEN / f"{name}.npz")) as f:
+                cache[name] = {k: f[k] for k in f.files}
+        return cache[name]
+
+    return load
