@@ -1,0 +1,88 @@
+"""Rigid transforms as [..., 4, 4] matrices and the MegaPose pose update."""
+from __future__ import annotations
+
+import torch
+
+from .rotations import ortho6d_to_rotmat
+
+
+def normalize_T(T: torch.Tensor) -> torch.Tensor:
+    """Re-orthonormalise the rotation block of a (near-)rigid transform, as the official ``normalize_T``.
+
+    The rotation is rebuilt from its first two columns with the 6D Gram–Schmidt of
+    :func:`ortho6d_to_rotmat`; the translation is kept and the bottom row becomes (0, 0, 0, 1).
+
+    Args:
+        T: [..., 4, 4].
+
+    Returns:
+        [..., 4, 4] rigid transforms (new tensor).
+    """
+    assert T.shape[-2:] == (4, 4), f"expected [..., 4, 4], got {tuple(T.shape)}"
+    R = ortho6d_to_rotmat(torch.cat((T[..., :3, 0], T[..., :3, 1]), dim=-1))
+    return make_T(R, T[..., :3, 3])
+
+
+def make_T(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """[..., 3, 3] rotation and [..., 3] translation → [..., 4, 4] transform."""
+    T = torch.zeros(R.shape[:-2] + (4, 4), dtype=R.dtype, device=R.device)
+    T[..., :3, :3] = R
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1
+    return T
+
+
+def invert_T(T: torch.Tensor) -> torch.Tensor:
+    """Inverse of rigid transforms: [..., 4, 4] → [..., 4, 4] (R^T, -R^T t)."""
+    Rt = T[..., :3, :3].transpose(-1, -2)
+    return make_T(Rt, -(Rt @ T[..., :3, 3:4])[..., 0])
+
+
+def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Apply [B, 4, 4] transforms to [B, N, 3] points → [B, N, 3]."""
+    assert T.shape[-2:] == (4, 4) and points.shape[-1] == 3
+    return points @ T[..., :3, :3].transpose(-1, -2) + T[..., None, :3, 3]
+
+
+def pose_update_with_reference_point(TCO: torch.Tensor, K_crop: torch.Tensor, vxvyvz: torch.Tensor,
+                                     dR: torch.Tensor, tCR: torch.Tensor) -> torch.Tensor:
+    """The MegaPose/CosyPose refiner update (official ``pose_update_with_reference_point``).
+
+    With the reference point (anchor) tCR = (x, y, z) in the camera frame:
+    z' = vz · z (multiplicative), x'/z' = vx / fx + x / z, y'/z' = vy / fy + y / z, using fx, fy of the
+    crop intrinsics of view 0; R' = dR · R and t' = dR · (t − tCR) + tCR'.
+
+    Args:
+        TCO: [B, 4, 4] current poses.
+        K_crop: [B, 3, 3] crop intrinsics (only fx, fy are used).
+        vxvyvz: [B, 3] network translation output (vx, vy in crop pixels, vz a depth ratio).
+        dR: [B, 3, 3] rotation update (from the 6D output).
+        tCR: [B, 3] anchor in the camera frame.
+
+    Returns:
+        [B, 4, 4] updated poses (not re-normalised).
+    """
+    B = TCO.shape[0]
+    assert TCO.shape == (B, 4, 4) and K_crop.shape == (B, 3, 3) and dR.shape == (B, 3, 3)
+    assert vxvyvz.shape == (B, 3) and tCR.shape == (B, 3), "vxvyvz and tCR must be [B, 3]"
+    z_src = tCR[:, 2:3]
+    z_tgt = vxvyvz[:, 2:3] * z_src
+    fxfy = torch.stack((K_crop[:, 0, 0], K_crop[:, 1, 1]), dim=-1)
+    xy_tgt = (vxvyvz[:, :2] / fxfy + tCR[:, :2] / z_src) * z_tgt
+    tCR_out = torch.cat((xy_tgt, z_tgt), dim=-1)
+    t_out = (dR @ (TCO[:, :3, 3] - tCR)[..., None])[..., 0] + tCR_out
+    return make_T(dR @ TCO[:, :3, :3], t_out)
+
+
+def apply_refiner_output(TCO: torch.Tensor, K_crop: torch.Tensor, net_out: torch.Tensor,
+                         tCR: torch.Tensor) -> torch.Tensor:
+    """Pose update from the 9-number refiner output: [0:6] 6D rotation, [6:9] (vx, vy, vz).
+
+    Args:
+        TCO: [B, 4, 4]; K_crop: [B, 3, 3]; net_out: [B, 9]; tCR: [B, 3].
+
+    Returns:
+        [B, 4, 4].
+    """
+    assert net_out.shape[-1] == 9, f"refiner output must be [B, 9], got {tuple(net_out.shape)}"
+    return pose_update_with_reference_point(TCO, K_crop, net_out[:, 6:9], ortho6d_to_rotmat(net_out[:, 0:6]), tCR)
