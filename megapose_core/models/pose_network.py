@@ -1,0 +1,200 @@
+"""The MegaPose pose network: a backbone and one or two linear heads (M ``models/pose_rigid.py``).
+
+Only the network part of the official ``PosePredictor`` lives here (no renderer, no mesh
+database, which add no checkpoint keys). State-dict keys: ``backbone.*``, ``pose_fc.*`` (refiner)
+and ``views_logits_head.*`` (coarse).
+
+Features follow the official ``net_forward``: a 4-D backbone output (WideResNet) is averaged over
+H×W, a 2-D one (vanilla ResNet, the output of its ``fc``) is used as is, and the heads are applied
+directly, with no activation in between.
+
+CPU speed: :meth:`PoseNetwork.configure_inference` switches on bf16 autocast and/or channels_last
+(outputs stay float32). ``torch.compile(model)`` is optional and works on top; nothing here needs it.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Dict, Optional
+
+import torch
+from torch import nn
+
+from .config import POSE_DIM, ConfigError, PoseModelConfig, config_for_channels
+from .resnet import resnet18, resnet34
+from .wide_resnet import WideResNet18, WideResNet34
+
+__all__ = ["PoseNetwork", "create_pose_model", "make_backbone", "random_pose_model"]
+
+
+def make_backbone(backbone_str: str, n_inputs: int) -> nn.Module:
+    """Backbone for an official ``backbone_str`` (M ``create_model_pose``), random weights.
+
+    - ``"vanilla_resnet34"``: torchvision ResNet-34 with ``fc`` 512→512 (the released models);
+    - ``"vanilla_resnet18"``: the same with ResNet-18 stages (this package's smaller option);
+    - ``"resnet34"`` / ``"resnet18"``: WideResNet34 / WideResNet18 (width 1);
+    - ``"resnet34_width=W"``: WideResNet34 with width W.
+
+    The returned module has ``n_features`` (size of the feature vector fed to the heads).
+    """
+    if backbone_str == "vanilla_resnet34":
+        return resnet34(num_classes=512, n_input_channels=n_inputs)
+    if backbone_str == "vanilla_resnet18":
+        return resnet18(num_classes=512, n_input_channels=n_inputs)
+    if backbone_str == "resnet34":
+        return WideResNet34(n_inputs=n_inputs)
+    if backbone_str == "resnet18":
+        return WideResNet18(n_inputs=n_inputs)
+    if isinstance(backbone_str, str) and "resnet34_width=" in backbone_str:
+        width_text = backbone_str.split("resnet34_width=")[1]
+        try:
+            width = int(width_text)
+        except ValueError:
+            raise ConfigError(f"bad width in backbone_str {backbone_str!r}") from None
+        return WideResNet34(n_inputs=n_inputs, width=width)
+    raise ConfigError(
+        f"unknown backbone_str {backbone_str!r}; expected 'vanilla_resnet34', 'vanilla_resnet18', "
+        "'resnet34', 'resnet18' or 'resnet34_width=W'"
+    )
+
+
+class PoseNetwork(nn.Module):
+    """Backbone + heads of a MegaPose coarse or refiner model.
+
+    ``forward(x [B, C, 240, 320]) -> [B, n_rendered_views]`` logits for a coarse model (``[B, 1]``
+    for the released one; score = sigmoid(logit)) or ``[B, 9]`` for a refiner: 6D rotation in
+    ``[:, 0:6]``, then (vx, vy, vz) in ``[:, 6:9]``. A network with both heads returns the pose.
+    :meth:`net_forward` returns every head by its official name (``"pose"``,
+    ``"renderings_logits"``).
+
+    Attributes: ``config`` (:class:`PoseModelConfig`), ``kind``, ``n_input_channels``,
+    ``backbone_str``; after :func:`~megapose_core.models.load_pose_model` also ``run_dir`` and
+    ``epoch``.
+    """
+
+    def __init__(self, backbone: nn.Module, config: PoseModelConfig) -> None:
+        super().__init__()
+        n_features = getattr(backbone, "n_features", None)
+        assert isinstance(n_features, int), "backbone must expose an integer n_features"
+        self.backbone = backbone
+        # Registration order as in the official PosePredictor (pose head first).
+        if config.predict_pose_update:
+            self.pose_fc = nn.Linear(n_features, POSE_DIM, bias=True)
+        if config.predict_rendered_views_logits:
+            self.views_logits_head = nn.Linear(n_features, config.n_rendered_views, bias=True)
+        self.config = config
+        self.n_features = n_features
+        self.run_dir: Optional[str] = None
+        self.epoch: Optional[int] = None
+        self.autocast_dtype: Optional[torch.dtype] = None
+        self.channels_last = False
+
+    # -- facts for the pipeline ------------------------------------------------------------------
+    @property
+    def kind(self) -> str:
+        return self.config.kind
+
+    @property
+    def n_input_channels(self) -> int:
+        return int(self.config.n_input_channels)
+
+    @property
+    def backbone_str(self) -> str:
+        return str(self.config.backbone_str)
+
+    @property
+    def n_rendered_views(self) -> int:
+        return self.config.n_rendered_views
+
+    # -- speed options ---------------------------------------------------------------------------
+    def configure_inference(
+        self, autocast_dtype: Optional[torch.dtype] = None, channels_last: bool = False
+    ) -> "PoseNetwork":
+        """Set CPU/GPU speed options; returns ``self``.
+
+        ``autocast_dtype=torch.bfloat16`` runs the forward under ``torch.autocast`` (CPU or CUDA,
+        following the input's device); outputs are cast back to float32. Results then differ from
+        float32 by ~1e-2 relative, so keep it off where official numbers must be matched.
+        ``channels_last=True`` converts the weights (and each input) to NHWC, usually faster with
+        oneDNN on CPU. ``torch.compile`` is optional and can wrap the configured module.
+        """
+        if autocast_dtype not in (None, torch.bfloat16, torch.float16):
+            raise ValueError(f"autocast_dtype must be None, bfloat16 or float16, got {autocast_dtype}")
+        self.autocast_dtype = autocast_dtype
+        self.channels_last = bool(channels_last)
+        self.to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
+        return self
+
+    # -- forward ---------------------------------------------------------------------------------
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        """Backbone features [B, n_features] (official ``net_forward`` pooling rule)."""
+        feat = self.backbone(x)
+        if feat.dim() == 4:
+            feat = feat.flatten(2).mean(dim=-1)
+        elif feat.dim() != 2:
+            raise ValueError(f"backbone output must be 2-D or 4-D, got shape {tuple(feat.shape)}")
+        return feat
+
+    def _heads(self, x: torch.Tensor) -> Dict[str, torch.Tensor]:
+        feat = self.features(x)
+        out: Dict[str, torch.Tensor] = {}
+        if hasattr(self, "pose_fc"):
+            out["pose"] = self.pose_fc(feat)
+        if hasattr(self, "views_logits_head"):
+            out["renderings_logits"] = self.views_logits_head(feat)
+        return out
+
+    def net_forward(self, x: torch.Tensor) -> Dict[str, torch.Tensor]:
+        """All heads: ``{"pose": [B, 9]}`` and/or ``{"renderings_logits": [B, n_views]}``."""
+        if x.dim() != 4 or x.shape[1] != self.n_input_channels:
+            raise ValueError(
+                f"{self.kind} network expects input [B, {self.n_input_channels}, H, W], "
+                f"got {tuple(x.shape)}"
+            )
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        if self.autocast_dtype is None:
+            return self._heads(x)
+        with torch.autocast(device_type=x.device.type, dtype=self.autocast_dtype):
+            out = self._heads(x)
+        return {k: v.float() for k, v in out.items()}
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out = self.net_forward(x)
+        return out["pose"] if "pose" in out else out["renderings_logits"]
+
+
+def create_pose_model(config: PoseModelConfig) -> PoseNetwork:
+    """Network for ``config`` with random weights, in train mode (as ``nn.Module`` defaults)."""
+    if config.backbone_str is None:
+        raise ConfigError("config has no backbone_str")
+    backbone = make_backbone(config.backbone_str, int(config.n_input_channels))
+    return PoseNetwork(backbone, config)
+
+
+def random_pose_model(
+    kind: str = "coarse",
+    n_input_channels: Optional[int] = None,
+    backbone_str: str = "vanilla_resnet34",
+    seed: int = 0,
+) -> PoseNetwork:
+    """Smoke-mode network with random (seeded) weights, in eval mode; no trained weights needed.
+
+    ``kind``: ``"coarse"`` (default 9 channels, output [B, 1]) or ``"refiner"`` (default 27
+    channels; 32 gives the RGB-D layout; output [B, 9]). BatchNorm running statistics are left at
+    their defaults (mean 0, var 1). The refiner's ``pose_fc`` is made a near-identity update:
+    weights ×0.01 and bias (1, 0, 0, 0, 1, 0, 0, 0, 1), i.e. 6D rotation ≈ identity, vx = vy ≈ 0,
+    vz ≈ 1, so a refinement step from random weights stays a small pose change.
+    """
+    config = config_for_channels(kind, n_input_channels, backbone_str)
+    config = dataclasses.replace(config, run_id=f"random-{kind}-{config.n_input_channels}ch-seed{seed}")
+    generator_state = torch.random.get_rng_state()
+    try:
+        torch.manual_seed(seed)
+        model = create_pose_model(config)
+        if hasattr(model, "pose_fc"):
+            with torch.no_grad():
+                model.pose_fc.weight.mul_(0.01)
+                model.pose_fc.bias.copy_(torch.tensor([1.0, 0, 0, 0, 1, 0, 0, 0, 1]))
+    finally:
+        torch.random.set_rng_state(generator_state)
+    return model.eval()
