@@ -1,0 +1,1 @@
+"""The MegaPose inference pipeline: network inputs, coarse scoring, refinement, tracking."""

@@ -1,0 +1,117 @@
+"""One full official refiner iteration (RGB-D refiner layout) up to the network input and the pose update.
+
+Crops, poses and intrinsics are compared with the golden arrays numerically; the renders (GL-driver
+dependent) by convention and statistics: silhouettes, colours, normals encoding and normalised depth.
+"""
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from megapose_core.geometry.transforms import apply_refiner_output
+from megapose_core.inference.network_inputs import (COARSE_LAYOUT, REFINER_RGB_LAYOUT, REFINER_RGBD_LAYOUT,
+                                                    build_network_inputs, normalize_depth)
+from megapose_core.meshes import MeshDatabase
+from megapose_core.rendering import Renderer
+
+
+@pytest.fixture(scope="module")
+def setup(golden, lmo_dir):
+    g = golden("refiner_iteration")
+    label = f"obj_{int(g['obj_id']):06d}"
+    db = MeshDatabase.from_folder(lmo_dir / "models", labels=[label])
+    rgb = cv2.imread(str(lmo_dir / "test/000002/rgb/000003.png"))[:, :, ::-1].copy()
+    depth = cv2.imread(str(lmo_dir / "test/000002/depth/000003.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
+    image = torch.cat((torch.from_numpy(rgb).permute(2, 0, 1).float() / 255, torch.from_numpy(depth)[None]))[None]
+    renderer = Renderer(db)
+    K = torch.from_numpy(g["K"])[None].repeat(2, 1, 1)
+    inputs = build_network_inputs(image, K, torch.from_numpy(g["TCO_raw"]), [label] * 2, db, renderer,
+                                  REFINER_RGBD_LAYOUT)
+    return g, db, renderer, image, K, label, inputs
+
+
+def rel_err(a, b, floor=1e-3):
+    return float(np.max(np.abs(np.asarray(a) - b) / (np.abs(b) + floor)))
+
+
+def test_geometry_of_the_iteration(setup):
+    g, *_, inputs = setup
+    assert np.abs(inputs.TCO.numpy() - g["TCO_input"]).max() < 1e-6
+    assert np.abs(inputs.tCR.numpy() - g["tCR"]).max() < 1e-6
+    assert np.abs(inputs.TCV_O.numpy() - g["TCV_O_input"]).max() < 1e-5
+    assert rel_err(inputs.K_crop.numpy(), g["K_crop"]) < 1e-5
+    assert rel_err(inputs.KV_crop.numpy(), g["KV_crop"]) < 1e-5
+    assert rel_err(inputs.boxes_rend.numpy(), g["boxes_rend"]) < 1e-5
+    assert rel_err(inputs.boxes_crop.numpy(), g["boxes_crop"]) < 1e-5
+
+
+def test_observation_crop_with_normalised_depth(setup):
+    g, *_, inputs = setup
+    assert inputs.images_crop.shape == (2, 4, 240, 320)
+    assert np.abs(inputs.images_crop.numpy() - g["images_crop"]).max() < 1e-4
+    # Missing depth maps to -1 with tCR_scale_clamp_center.
+    assert (inputs.images_crop[:, 3][g["images_crop"][:, 3] == -1] == -1).all()
+
+
+def test_renders_by_convention_and_statistics(setup):
+    g, *_, inputs = setup
+    ours, ref = inputs.renders.numpy(), g["renders"]
+    assert ours.shape == ref.shape == (2, 28, 240, 320)
+    for v in range(4):
+        mask_ours, mask_ref = ours[:, 7 * v + 6] > -1, ref[:, 7 * v + 6] > -1
+        iou = (mask_ours & mask_ref).sum() / (mask_ours | mask_ref).sum()
+        assert iou > 0.97, f"view {v}: silhouette IoU {iou:.3f}"
+        both = mask_ours & mask_ref
+        rgb_err = np.abs(ours[:, 7 * v:7 * v + 3] - ref[:, 7 * v:7 * v + 3]).transpose(1, 0, 2, 3)[:, both] * 255
+        normal_err = np.abs(ours[:, 7 * v + 3:7 * v + 6] - ref[:, 7 * v + 3:7 * v + 6]).transpose(1, 0, 2, 3)[:, both] * 255
+        depth_err = np.abs(ours[:, 7 * v + 6] - ref[:, 7 * v + 6])[both]
+        assert np.median(rgb_err) <= 1.0, f"view {v}: RGB differs"
+        assert np.median(normal_err) <= 2.0 and np.percentile(normal_err, 75) <= 6.0, f"view {v}: normals differ"
+        assert np.median(depth_err) < 2e-3, f"view {v}: normalised depth differs"
+        # Background: black RGB, black normals, depth -1.
+        off = ~mask_ours & ~mask_ref
+        assert (ours[:, 7 * v:7 * v + 6].transpose(1, 0, 2, 3)[:, off] == 0).all()
+
+
+def test_network_input_layout_and_pose_update(setup):
+    g, *_, inputs = setup
+    assert inputs.x.shape == (2, 32, 240, 320)
+    assert torch.equal(inputs.x[:, :4], inputs.images_crop) and torch.equal(inputs.x[:, 4:], inputs.renders)
+    net_out = torch.from_numpy(g["net_out"]).repeat(2, 1)
+    TCO_out = apply_refiner_output(inputs.TCO, inputs.K_crop, net_out, inputs.tCR)
+    assert rel_err(TCO_out.numpy(), g["TCO_output"], floor=1e-6) < 1e-5
+
+
+def assert_same_render(a, b):
+    """Equal up to one colour level on a handful of edge pixels (the view's place in the GL atlas
+    changes the rasteriser's rounding on a few pixels)."""
+    diff = (a - b).abs()
+    assert diff.max() <= 1 / 255 + 1e-6 and (diff > 0).float().mean() < 1e-3
+
+
+def test_coarse_and_rgb_refiner_layouts(setup):
+    """Coarse (9 channels) renders view 0 of the refiner; the RGB refiner drops the depth channels."""
+    g, db, renderer, image, K, label, inputs = setup
+    assert bool(g["coarse_equals_refiner_view0"])
+    coarse = build_network_inputs(image, K, torch.from_numpy(g["TCO_raw"]), [label] * 2, db, renderer, COARSE_LAYOUT)
+    assert coarse.x.shape == (2, 9, 240, 320) and COARSE_LAYOUT.n_channels == 9
+    assert torch.allclose(coarse.x[:, :3], inputs.images_crop[:, :3])
+    assert_same_render(coarse.renders, inputs.renders[:, :6])
+    rgb = build_network_inputs(image[:, :3], K, torch.from_numpy(g["TCO_raw"]), [label] * 2, db, renderer,
+                               REFINER_RGB_LAYOUT)
+    assert rgb.x.shape == (2, 27, 240, 320) and REFINER_RGB_LAYOUT.n_channels == 27
+    keep = [c for v in range(4) for c in range(7 * v, 7 * v + 6)]
+    assert_same_render(rgb.renders, inputs.renders[:, keep])
+    with pytest.raises(ValueError, match="needs depth"):
+        build_network_inputs(image[:, :3], K, torch.from_numpy(g["TCO_raw"]), [label] * 2, db, renderer,
+                             REFINER_RGBD_LAYOUT)
+
+
+def test_depth_normalizations():
+    d = torch.tensor([[[[0.0, 0.5, 1.0, 3.0]]]])
+    z = torch.tensor([1.0])
+    assert torch.equal(normalize_depth(d, z, "tCR_scale"), d)
+    assert torch.equal(normalize_depth(d, z, "tCR_scale_clamp_center"), torch.tensor([[[[-1.0, -0.5, 0.0, 1.0]]]]))
+    assert torch.equal(normalize_depth(d, z, "tCR_center_clamp"), torch.tensor([[[[-1.0, -0.5, 0.0, 2.0]]]]))
+    with pytest.raises(ValueError, match="unknown depth normalization"):
+        normalize_depth(d, z, "bogus")
