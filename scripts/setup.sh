@@ -25,7 +25,7 @@ stamp="$VENV/.megapose_requirements.sha256"
 want="$(cat requirements/*.txt scripts/setup.sh | sha256sum | cut -d' ' -f1)"
 if [ "$(cat "$stamp" 2>/dev/null || true)" != "$want" ]; then
   say "installing pinned Python dependencies (a few minutes on a fresh machine)"
-  "$PY" -m pip install -q --disable-pip-version-check -r requirements/core.txt -r requirements/ros.txt -r requirements/test.txt
+  "$PY" -m pip install -q --disable-pip-version-check -r requirements/core.txt -r requirements/ros.txt -r requirements/train.txt -r requirements/test.txt
   # pyrender's metadata pins PyOpenGL==3.1.0, which cannot create a headless context: install it alone.
   "$PY" -m pip install -q --disable-pip-version-check --no-deps "pyrender==0.1.45"
   # The ROS message wheels export CMake include paths of their build machine; point them at this venv.
