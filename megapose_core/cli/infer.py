@@ -1,0 +1,138 @@
+"""``megapose-infer EXAMPLE_DIR``: MegaPose on one image laid out like the official examples.
+
+EXAMPLE_DIR holds ``image_rgb.png``, optional ``image_depth.png`` (uint16, mm), ``camera_data.json``
+(``{"K": 3x3, "resolution": [h, w]}``), ``inputs/object_data.json`` (``[{"label", "bbox_modal":
+[x1, y1, x2, y2]}]``) and ``meshes/<label>/<mesh>.ply|obj`` (or ``meshes/<label>.ply``). It writes
+``outputs/object_data.json`` (``[{"label", "TWO": [[qx, qy, qz, qw], [tx, ty, tz]]}]``, metres, the
+camera as world frame — the official format) and ``visualizations/{contour_overlay,mesh_overlay,
+all_results}.png``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+def read_example(example_dir: Path, use_depth: bool):
+    """(rgb [H, W, 3] uint8, depth [H, W] metres or None, K [3, 3], detections list)."""
+    from ..inference.estimator import Detection
+    rgb_path = example_dir / "image_rgb.png"
+    if not rgb_path.is_file():
+        raise ValueError(f"{rgb_path} not found: EXAMPLE_DIR must hold image_rgb.png (official example layout)")
+    bgr = cv2.imread(str(rgb_path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f"cannot read image {rgb_path}")
+    rgb = bgr[:, :, ::-1].copy()
+    camera = json.loads((example_dir / "camera_data.json").read_text())
+    K = np.asarray(camera["K"], dtype=np.float64).reshape(3, 3)
+    if "resolution" in camera and tuple(camera["resolution"]) != rgb.shape[:2]:
+        raise ValueError(f"camera_data.json resolution {camera['resolution']} != image size {list(rgb.shape[:2])}")
+    depth = None
+    if use_depth:
+        depth_path = example_dir / "image_depth.png"
+        if not depth_path.is_file():
+            raise ValueError(f"--depth given but {depth_path} does not exist")
+        depth = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0
+    objects = json.loads((example_dir / "inputs" / "object_data.json").read_text())
+    detections = [Detection(o["label"], tuple(float(v) for v in o["bbox_modal"]), o.get("score")) for o in objects]
+    return rgb, depth, K, detections
+
+
+def pose_to_official(TCO: np.ndarray) -> list:
+    """[4, 4] → [[qx, qy, qz, qw], [tx, ty, tz]] (official ``transform_to_list``)."""
+    import torch
+    from ..geometry.rotations import rotmat_to_quat
+    q = rotmat_to_quat(torch.as_tensor(TCO[:3, :3], dtype=torch.float64)).tolist()
+    return [q, [float(v) for v in TCO[:3, 3]]]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="megapose-infer", description=__doc__.splitlines()[0])
+    parser.add_argument("example_dir", type=Path)
+    parser.add_argument("--model", default="default",
+                        help="'default' (embedded), 'random' (smoke test), or an official megapose-1.0-* name")
+    parser.add_argument("--models-dir", type=Path, default=None, help="folder of the official run folders")
+    parser.add_argument("--coarse-run-dir", type=Path, default=None, help="a coarse training run folder")
+    parser.add_argument("--refiner-run-dir", type=Path, default=None, help="a refiner training run folder")
+    parser.add_argument("--depth", action="store_true", help="read image_depth.png (RGB-D models, ICP)")
+    parser.add_argument("--mesh-units", default="mm", choices=["mm", "cm", "m"])
+    parser.add_argument("--so3-grid-size", type=int, default=None, choices=[72, 512, 576, 4608])
+    parser.add_argument("--n-refiner-iterations", type=int, default=None)
+    parser.add_argument("--n-pose-hypotheses", type=int, default=None)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--dtype", default="auto", choices=["auto", "fp32", "bf16"])
+    parser.add_argument("--threads", type=int, default=None)
+    args = parser.parse_args(argv)
+
+    from ..inference.estimator import PoseEstimator
+    from ..meshes import MeshDatabase
+    from ..visualization import contour_overlay, mesh_overlay, pose_overlay_panel, render_full
+
+    example_dir = args.example_dir
+    try:
+        rgb, depth, K, detections = read_example(example_dir, args.depth)
+    except (OSError, KeyError, ValueError, json.JSONDecodeError) as exc:
+        print(f"megapose-infer: {exc}", file=sys.stderr)
+        return 2
+    settings = {k: v for k, v in dict(so3_grid_size=args.so3_grid_size, n_refiner_iterations=args.n_refiner_iterations,
+                                      n_pose_hypotheses=args.n_pose_hypotheses).items() if v is not None}
+    settings["progress"] = True
+    t0 = time.perf_counter()
+    if args.coarse_run_dir or args.refiner_run_dir:
+        if not (args.coarse_run_dir and args.refiner_run_dir):
+            print("megapose-infer: give both --coarse-run-dir and --refiner-run-dir", file=sys.stderr)
+            return 2
+        from ..inference.estimator import InferenceSettings
+        from ..inference.runtime import configure_runtime, resolve_dtype
+        from ..models import load_pose_model
+        configure_runtime(args.threads)
+        coarse, refiner = load_pose_model(args.coarse_run_dir), load_pose_model(args.refiner_run_dir)
+        autocast = resolve_dtype(args.dtype, args.device)
+        for net in (coarse, refiner):
+            net.configure_inference(autocast_dtype=autocast, channels_last=autocast is not None)
+        db = MeshDatabase.from_folder(example_dir / "meshes", units=args.mesh_units)
+        estimator = PoseEstimator(db, coarse, refiner, InferenceSettings(**settings), device=args.device,
+                                  model_name=f"{args.coarse_run_dir.name}+{args.refiner_run_dir.name}")
+    else:
+        estimator = PoseEstimator.create(example_dir / "meshes", mesh_units=args.mesh_units, model=args.model,
+                                         models_dir=args.models_dir, device=args.device, use_depth=args.depth,
+                                         dtype=args.dtype, num_threads=args.threads, **settings)
+    print(f"[megapose-infer] model {estimator.model_name}, {len(detections)} detection(s), "
+          f"loaded in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    results = estimator.estimate(rgb, K, detections, depth=depth)
+    out_dir = example_dir / "outputs"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    records = []
+    for r in results:
+        if r.ok:
+            records.append({"label": r.label, "TWO": pose_to_official(r.TCO), "score": r.score,
+                            "coarse_score": r.coarse_score})
+        else:
+            print(f"[megapose-infer] skipped {r.label}: {r.error}", file=sys.stderr)
+    (out_dir / "object_data.json").write_text(json.dumps(records, indent=2))
+    good = [r for r in results if r.ok]
+    vis_dir = example_dir / "visualizations"
+    vis_dir.mkdir(exist_ok=True)
+    if good:
+        labels = [r.label for r in good]
+        TCO = np.stack([r.TCO for r in good])
+        render_rgb, _, index = render_full(estimator.renderer, labels, TCO, K, rgb.shape[:2])
+        cv2.imwrite(str(vis_dir / "contour_overlay.png"), contour_overlay(rgb, index)[:, :, ::-1])
+        cv2.imwrite(str(vis_dir / "mesh_overlay.png"), mesh_overlay(rgb, render_rgb, index)[:, :, ::-1])
+        panel = pose_overlay_panel(rgb, estimator.renderer, labels, TCO, K, [r.box for r in good],
+                                   [f"{r.label} {r.score:.2f}" for r in good])
+        cv2.imwrite(str(vis_dir / "all_results.png"), panel[:, :, ::-1])
+    timing = good[0].timings if good else {}
+    print(f"[megapose-infer] wrote {out_dir / 'object_data.json'} ({len(records)} pose(s)) and {vis_dir}/; "
+          + ", ".join(f"{k} {v:.2f} s" for k, v in timing.items()), file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

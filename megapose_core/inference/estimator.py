@@ -1,0 +1,369 @@
+"""``PoseEstimator``: MegaPose inference for one image — coarse → top-K → refine → rescore → optional ICP —
+and the tracking step (refine from the previous pose + the coarse score as a confidence).
+
+Inputs are plain arrays (RGB uint8 [H, W, 3], optional depth [H, W] metres, K [3, 3], detections as
+(label, box, score)); every detection gets a :class:`PoseEstimate`, with ``error`` set (and no pose)
+when it had to be skipped, so that one bad detection never costs the others.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+import torch
+
+from ..geometry.camera import check_K
+from ..hypotheses import DEFAULT_SO3_GRID_SIZE, load_so3_grid
+from ..meshes import MeshDatabase
+from .icp import refine_poses_icp
+from .stages import Observation, coarse_hypotheses, layout_of, refine_poses, score_poses
+
+
+@dataclasses.dataclass(frozen=True)
+class Detection:
+    """A 2D detection: mesh ``label``, ``box`` (x1, y1, x2, y2) in pixels, optional detector ``score``."""
+
+    label: str
+    box: tuple[float, float, float, float]
+    score: float | None = None
+
+
+@dataclasses.dataclass
+class PoseEstimate:
+    """Result for one detection (or one tracked object).
+
+    Attributes:
+        label: object label.
+        TCO: [4, 4] float64 object → camera pose in metres, None when skipped.
+        coarse_score: sigmoid of the coarse logit of the kept hypothesis (before refinement).
+        score: sigmoid of the coarse network's logit on the final pose (official ``pose_score``).
+        box: the detection box (estimate) or the box of the projected pose (track).
+        timings: seconds per stage.
+        error: None, or why this detection was skipped.
+        icp: None, or the ICP outcome ("accepted", "rejected: ...").
+    """
+
+    label: str
+    TCO: np.ndarray | None
+    coarse_score: float = float("nan")
+    score: float = float("nan")
+    box: tuple[float, float, float, float] | None = None
+    timings: dict = dataclasses.field(default_factory=dict)
+    error: str | None = None
+    icp: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None
+
+
+@dataclasses.dataclass
+class InferenceSettings:
+    """Pipeline knobs (defaults: the official ``megapose-1.0-RGB`` settings).
+
+    Attributes:
+        so3_grid_size: 72, 576 or 4608 coarse rotations per detection.
+        n_pose_hypotheses: top-K coarse hypotheses refined (1, or 5 for multi-hypothesis).
+        n_refiner_iterations: refiner iterations of a full estimate.
+        run_icp: ICP on depth after scoring (needs depth).
+        coarse_chunk / refiner_chunk: hypotheses per network batch (memory bound).
+        progress: show tqdm progress bars (stderr) on the coarse and refiner stages.
+    """
+
+    so3_grid_size: int = DEFAULT_SO3_GRID_SIZE
+    n_pose_hypotheses: int = 1
+    n_refiner_iterations: int = 5
+    run_icp: bool = False
+    coarse_chunk: int = 32
+    refiner_chunk: int = 8
+    progress: bool = False
+
+
+class PoseEstimator:
+    """MegaPose for a set of meshes, a coarse and a refiner network.
+
+    Args:
+        mesh_db: the objects (labels = detection class ids).
+        coarse_model: coarse network (9 input channels for the released one).
+        refiner_model: refiner network (27 RGB / 32 RGB-D channels).
+        settings: :class:`InferenceSettings`.
+        device: torch device of the networks ("cpu" or "cuda").
+        renderer: a :class:`megapose_core.rendering.Renderer` over ``mesh_db`` (created if None).
+        model_name: a name for logs and diagnostics.
+    """
+
+    def __init__(self, mesh_db: MeshDatabase, coarse_model, refiner_model, settings: InferenceSettings | None = None,
+                 device: str | torch.device = "cpu", renderer=None, model_name: str = "custom"):
+        if coarse_model.kind not in ("coarse", "coarse+refiner") or coarse_model.config.n_rendered_views != 1:
+            raise ValueError(f"coarse_model must be a 1-view coarse network, got a {coarse_model.kind} network")
+        if refiner_model.kind not in ("refiner", "coarse+refiner"):
+            raise ValueError(f"refiner_model must be a refiner network, got a {refiner_model.kind} network")
+        self.mesh_db = mesh_db
+        self.device = torch.device(device)
+        self.coarse_model = coarse_model.to(self.device).eval()
+        self.refiner_model = refiner_model.to(self.device).eval()
+        layout_of(self.coarse_model)
+        self.refiner_layout = layout_of(self.refiner_model)
+        self.settings = settings or InferenceSettings()
+        self.model_name = model_name
+        if renderer is None:
+            from ..rendering import Renderer
+            renderer = Renderer(mesh_db)
+        self.renderer = renderer
+        self._grids: dict[int, torch.Tensor] = {}
+
+    # -- construction ------------------------------------------------------------------------------
+    @classmethod
+    def create(cls, meshes_dir: str | Path, mesh_units: str = "mm", model: str = "default",
+               models_dir: str | Path | None = None, device: str = "cpu", use_depth: bool = False,
+               labels: Sequence[str] | None = None, dtype: str = "auto", num_threads: int | None = None,
+               **settings) -> "PoseEstimator":
+        """Estimator from a meshes folder and a model name.
+
+        Args:
+            meshes_dir: folder of meshes (``<label>.ply`` or ``<label>/<mesh>``).
+            model: "default" (the embedded model), "random" (smoke mode: random weights), or an official
+                name (``megapose-1.0-RGB``, ``-RGBD``, ``-RGB-multi-hypothesis``, ``-RGB-multi-hypothesis-icp``)
+                resolved in ``models_dir``.
+            use_depth: run ICP on depth when the model asks for it (named ``-icp``) — depth must then be given.
+            dtype: "fp32", "bf16" (autocast) or "auto" (bf16 on CPUs with native bf16, fp32 elsewhere).
+            num_threads: torch intra-op threads (default: all cores).
+            settings: overrides of :class:`InferenceSettings` fields.
+        """
+        from ..models import load_named_model, random_pose_model
+        from .runtime import configure_runtime, resolve_dtype
+        configure_runtime(num_threads)
+        mesh_db = MeshDatabase.from_folder(meshes_dir, units=mesh_units, labels=labels)
+        base = InferenceSettings()
+        if model == "random":
+            coarse, refiner = random_pose_model("coarse", seed=0), random_pose_model("refiner", seed=1)
+        elif model == "default":
+            from ..models.embedded import load_default_model
+            coarse, refiner = load_default_model(device=device)
+        else:
+            loaded = load_named_model(model, models_dir, device=device)
+            coarse, refiner = loaded.coarse, loaded.refiner
+            spec = loaded.spec
+            base = InferenceSettings(n_pose_hypotheses=spec.n_pose_hypotheses,
+                                     n_refiner_iterations=spec.n_refiner_iterations,
+                                     run_icp=bool(spec.run_depth_refiner and use_depth))
+        merged = dataclasses.replace(base, **settings)
+        autocast = resolve_dtype(dtype, device)
+        for net in (coarse, refiner):
+            net.configure_inference(autocast_dtype=autocast, channels_last=autocast is not None)
+        return cls(mesh_db, coarse, refiner, merged, device=device, model_name=model)
+
+    # -- facts -------------------------------------------------------------------------------------
+    @property
+    def labels(self) -> list[str]:
+        return self.mesh_db.labels
+
+    @property
+    def requires_depth(self) -> bool:
+        return self.refiner_layout.input_depth
+
+    def mesh_extents(self, label: str) -> np.ndarray:
+        """[3] axis-aligned size of the mesh in metres."""
+        return self.mesh_db[label].extents
+
+    # -- inputs ------------------------------------------------------------------------------------
+    def _observation(self, rgb: np.ndarray, K: np.ndarray, depth: np.ndarray | None) -> Observation:
+        rgb = np.asarray(rgb)
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise ValueError(f"rgb must be an [H, W, 3] uint8 image, got {rgb.shape} {rgb.dtype}")
+        K_t = torch.as_tensor(np.asarray(K, dtype=np.float32)).reshape(1, 3, 3)
+        check_K(K_t)
+        image = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float().div_(255)
+        if depth is not None:
+            depth = np.asarray(depth, dtype=np.float32)
+            if depth.shape != rgb.shape[:2]:
+                raise ValueError(f"depth must be [H, W] = {rgb.shape[:2]} like the image, got {depth.shape}")
+            # Missing or invalid depth (NaN, inf, negative) is 0, the official "no measurement".
+            depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
+            image = torch.cat((image, torch.from_numpy(depth)[None]), 0)
+        elif self.requires_depth:
+            raise ValueError(f"model {self.model_name!r} needs a depth image (RGB-D refiner)")
+        return Observation(images=image[None], K=K_t)
+
+    def _check_detection(self, det: Detection, hw: tuple[int, int]) -> str | None:
+        if det.label not in self.mesh_db:
+            return f"unknown label {det.label!r} (no mesh; known: {', '.join(self.labels[:10])})"
+        box = np.asarray(det.box, dtype=np.float64)
+        if box.shape != (4,) or not np.isfinite(box).all():
+            return f"invalid box {det.box!r} (needs 4 finite numbers x1, y1, x2, y2)"
+        x1, y1, x2, y2 = box
+        if x2 - x1 < 1 or y2 - y1 < 1:
+            return f"degenerate box {det.box!r} (width and height must be >= 1 px)"
+        H, W = hw
+        if x2 <= 0 or y2 <= 0 or x1 >= W or y1 >= H:
+            return f"box {det.box!r} lies outside the {W}x{H} image"
+        return None
+
+    # -- the two entry points -----------------------------------------------------------------------
+    def estimate(self, rgb: np.ndarray, K: np.ndarray, detections: Iterable[Detection | tuple],
+                 depth: np.ndarray | None = None, n_refiner_iterations: int | None = None,
+                 n_pose_hypotheses: int | None = None) -> list[PoseEstimate]:
+        """Full MegaPose estimate of every detection of one image.
+
+        Args:
+            rgb: [H, W, 3] uint8. K: [3, 3]. detections: :class:`Detection` or (label, box[, score]) tuples.
+            depth: [H, W] metres (0 / NaN = missing), needed by RGB-D models and ICP.
+
+        Returns:
+            one :class:`PoseEstimate` per detection, in order.
+
+        Raises:
+            ValueError: a bad image, K or depth (these concern every detection).
+        """
+        s = self.settings
+        n_iter = s.n_refiner_iterations if n_refiner_iterations is None else int(n_refiner_iterations)
+        top_k = s.n_pose_hypotheses if n_pose_hypotheses is None else int(n_pose_hypotheses)
+        t0 = time.perf_counter()
+        obs = self._observation(rgb, K, depth)
+        dets = [d if isinstance(d, Detection) else Detection(*d) for d in detections]
+        results = [PoseEstimate(label=d.label, TCO=None, box=tuple(float(v) for v in d.box)) for d in dets]
+        keep = []
+        for i, d in enumerate(dets):
+            problem = self._check_detection(d, obs.hw)
+            if problem:
+                results[i].error = problem
+            else:
+                keep.append(i)
+        if not keep:
+            return results
+        labels = [dets[i].label for i in keep]
+        boxes = torch.tensor([dets[i].box for i in keep], dtype=torch.float32)
+        image_ids = torch.zeros(len(keep), dtype=torch.long)
+        timings = {}
+
+        # Coarse: every grid rotation of every detection, scored by the coarse network.
+        t = time.perf_counter()
+        grid = self._grid(s.so3_grid_size)
+        M = grid.shape[0]
+        TCO_init = coarse_hypotheses(obs, image_ids, boxes, labels, grid, self.mesh_db)      # [D, M, 4, 4]
+        flat_labels = [l for l in labels for _ in range(M)]
+        flat_ids = image_ids.repeat_interleave(M)
+        with self._progress(len(flat_labels), "coarse hypotheses") as bar:
+            coarse_logits = score_poses(self.coarse_model, obs, flat_ids, TCO_init.reshape(-1, 4, 4), flat_labels,
+                                        self.mesh_db, self.renderer, s.coarse_chunk, bar).reshape(len(keep), M)
+        k = max(1, min(top_k, M))
+        # Stable descending sort: among equal logits the lower grid index wins (deterministic).
+        top_idx = torch.sort(coarse_logits, dim=1, descending=True, stable=True).indices[:, :k]   # [D, k]
+        top_logits = torch.gather(coarse_logits, 1, top_idx)
+        TCO_top = torch.gather(TCO_init, 1, top_idx[..., None, None].expand(-1, -1, 4, 4)).reshape(-1, 4, 4)
+        timings["coarse"] = time.perf_counter() - t
+
+        # Refine every kept hypothesis, rescore with the coarse network, keep the best per detection.
+        t = time.perf_counter()
+        hyp_labels = [l for l in labels for _ in range(k)]
+        hyp_ids = image_ids.repeat_interleave(k)
+        with self._progress(n_iter, "refiner iterations") as bar:
+            refined = refine_poses(self.refiner_model, obs, hyp_ids, TCO_top, hyp_labels, self.mesh_db,
+                                   self.renderer, n_iter, s.refiner_chunk, bar)[-1]
+        timings["refiner"] = time.perf_counter() - t
+        t = time.perf_counter()
+        pose_logits = score_poses(self.coarse_model, obs, hyp_ids, refined, hyp_labels, self.mesh_db,
+                                  self.renderer, s.coarse_chunk).reshape(len(keep), k)
+        best = torch.sort(pose_logits, dim=1, descending=True, stable=True).indices[:, 0]
+        rows = torch.arange(len(keep)) * k + best
+        final = refined[rows]
+        timings["scoring"] = time.perf_counter() - t
+
+        icp_notes = [None] * len(keep)
+        if s.run_icp:
+            if not obs.has_depth:
+                raise ValueError("ICP needs a depth image")
+            t = time.perf_counter()
+            outcomes = refine_poses_icp(final, labels, obs.images[0, 3].numpy(), obs.K[0].numpy(), self.renderer)
+            for j, o in enumerate(outcomes):
+                if o.accepted:
+                    final[j] = torch.from_numpy(o.TCO).float()
+                icp_notes[j] = "accepted" if o.accepted else f"rejected: {o.reason}"
+            timings["icp"] = time.perf_counter() - t
+        timings["total"] = time.perf_counter() - t0
+
+        for j, i in enumerate(keep):
+            r = results[i]
+            r.TCO = final[j].double().numpy()
+            r.coarse_score = _sigmoid(float(top_logits[j, best[j]]))
+            r.score = _sigmoid(float(pose_logits[j, best[j]]))
+            r.timings = dict(timings)
+            r.icp = icp_notes[j]
+        return results
+
+    def track(self, rgb: np.ndarray, K: np.ndarray, previous: Iterable[tuple[str, np.ndarray]],
+              depth: np.ndarray | None = None, n_refiner_iterations: int = 1) -> list[PoseEstimate]:
+        """Tracking step: refine each object from its previous pose, rescore with the coarse network.
+
+        The score (sigmoid of the coarse logit on the refined pose) is the confidence a caller thresholds
+        to detect a lost track.
+
+        Args:
+            previous: (label, TCO [4, 4]) of each tracked object.
+
+        Returns:
+            one :class:`PoseEstimate` per object; ``box`` is the box of the projected refined pose.
+        """
+        t0 = time.perf_counter()
+        obs = self._observation(rgb, K, depth)
+        prev = [(label, np.asarray(T, dtype=np.float64)) for label, T in previous]
+        results = [PoseEstimate(label=l, TCO=None) for l, _ in prev]
+        keep = []
+        for i, (label, T) in enumerate(prev):
+            if label not in self.mesh_db:
+                results[i].error = f"unknown label {label!r}"
+            elif T.shape != (4, 4) or not np.isfinite(T).all() or T[2, 3] <= 0:
+                results[i].error = "previous pose is not a finite pose in front of the camera"
+            else:
+                keep.append(i)
+        if not keep:
+            return results
+        labels = [prev[i][0] for i in keep]
+        TCO = torch.tensor(np.stack([prev[i][1] for i in keep]), dtype=torch.float32)
+        ids = torch.zeros(len(keep), dtype=torch.long)
+        t = time.perf_counter()
+        refined = refine_poses(self.refiner_model, obs, ids, TCO, labels, self.mesh_db, self.renderer,
+                               int(n_refiner_iterations), self.settings.refiner_chunk)[-1]
+        t_ref = time.perf_counter() - t
+        t = time.perf_counter()
+        logits = score_poses(self.coarse_model, obs, ids, refined, labels, self.mesh_db, self.renderer,
+                             self.settings.coarse_chunk)
+        t_score = time.perf_counter() - t
+        boxes = self.project_boxes(labels, refined, obs.K[0])
+        total = time.perf_counter() - t0
+        for j, i in enumerate(keep):
+            r = results[i]
+            r.TCO = refined[j].double().numpy()
+            r.score = r.coarse_score = _sigmoid(float(logits[j]))
+            r.box = tuple(float(v) for v in boxes[j])
+            r.timings = {"refiner": t_ref, "scoring": t_score, "total": total}
+        return results
+
+    # -- helpers ------------------------------------------------------------------------------------
+    def project_boxes(self, labels: Sequence[str], TCO: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+        """[B, 4] boxes of the projected 2000 mesh points at poses TCO [B, 4, 4] with K [3, 3]."""
+        from ..geometry.camera import boxes_from_uv, project_points
+        points = self.mesh_db.sample_points(list(labels), 2000)
+        return boxes_from_uv(project_points(points, K[None].expand(len(labels), 3, 3), TCO.float()))
+
+    def _progress(self, total: int, desc: str):
+        import contextlib
+        if not self.settings.progress:
+            return contextlib.nullcontext(None)
+        from tqdm import tqdm
+        return tqdm(total=total, desc=desc, unit="hyp" if "hypotheses" in desc else "it", leave=False)
+
+    def _grid(self, n: int) -> torch.Tensor:
+        if n not in self._grids:
+            self._grids[n] = load_so3_grid(n)
+        return self._grids[n]
+
+
+def _sigmoid(x: float) -> float:
+    if x == float("-inf"):
+        return 0.0
+    return 1.0 / (1.0 + math.exp(-x)) if x > -50 else 0.0

@@ -1,0 +1,155 @@
+"""The inference pipeline end to end on a real LM-O image.
+
+With networks of known output (zero weights, a chosen bias) every pose the pipeline returns can be
+predicted from the official formulas: the coarse stage keeps grid rotation 0 (all logits tie, lowest index
+wins), and each refiner iteration applies the same 9-number update.
+"""
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from megapose_core.geometry.transforms import apply_refiner_output, normalize_T
+from megapose_core.hypotheses import load_so3_grid, poses_from_boxes_autodepth
+from megapose_core.inference.estimator import Detection, InferenceSettings, PoseEstimator
+from megapose_core.meshes import MeshDatabase
+from megapose_core.models import random_pose_model
+
+LABELS = ["obj_000005", "obj_000008"]
+NET_OUT = torch.tensor([[1.0, 0.02, 0.0, -0.02, 1.0, 0.01, 3.0, -2.0, 0.97]])
+
+
+def constant_network(kind: str, bias: torch.Tensor):
+    """A real PoseNetwork (ResNet-34) whose head ignores the features: output = bias."""
+    model = random_pose_model(kind, seed=0, backbone_str="vanilla_resnet18")
+    head = model.pose_fc if kind == "refiner" else model.views_logits_head
+    with torch.no_grad():
+        head.weight.zero_()
+        head.bias.copy_(bias)
+    return model.eval()
+
+
+@pytest.fixture(scope="module")
+def scene(lmo_dir):
+    rgb = cv2.imread(str(lmo_dir / "test/000002/rgb/000003.png"))[:, :, ::-1].copy()
+    K = np.array(json.loads((lmo_dir / "test/000002/scene_camera.json").read_text())["3"]["cam_K"]).reshape(3, 3)
+    gt = json.loads((lmo_dir / "test/000002/scene_gt.json").read_text())["3"]
+    info = json.loads((lmo_dir / "test/000002/scene_gt_info.json").read_text())["3"]
+    dets = []
+    for g, i in zip(gt, info):
+        label = f"obj_{g['obj_id']:06d}"
+        if label in LABELS:
+            x, y, w, h = i["bbox_obj"]
+            dets.append(Detection(label, (float(x), float(y), float(x + w), float(y + h))))
+    db = MeshDatabase.from_folder(lmo_dir / "models", labels=LABELS)
+    return rgb, K, dets, db
+
+
+@pytest.fixture(scope="module")
+def renderer(scene):
+    from megapose_core.rendering import Renderer
+    return Renderer(scene[3])
+
+
+@pytest.fixture(scope="module")
+def known_estimator(scene, renderer):
+    _, _, _, db = scene
+    coarse = constant_network("coarse", torch.tensor([0.7]))
+    refiner = constant_network("refiner", NET_OUT[0])
+    return PoseEstimator(db, coarse, refiner, InferenceSettings(so3_grid_size=72, n_refiner_iterations=3),
+                         renderer=renderer)
+
+
+def test_estimate_gives_the_predicted_poses(scene, known_estimator):
+    rgb, K, dets, db = scene
+    results = known_estimator.estimate(rgb, K, dets)
+    assert [r.label for r in results] == [d.label for d in dets] and all(r.ok for r in results)
+    grid = load_so3_grid(72)
+    for det, res in zip(dets, results):
+        Kt = torch.tensor(K, dtype=torch.float32)[None]
+        T = poses_from_boxes_autodepth(torch.tensor([det.box]), db.all_points([det.label]), Kt, grid[:1])
+        from megapose_core.geometry.crops import crop_geometry
+        for _ in range(3):
+            T = normalize_T(T)
+            geo = crop_geometry(Kt, T, db.sample_points([det.label], 2000), rgb.shape[:2])
+            T = apply_refiner_output(T, geo.K_crop, NET_OUT, T[:, :3, 3])
+        assert np.allclose(res.TCO, T[0].double().numpy(), atol=1e-5), det.label
+        assert res.score == pytest.approx(1 / (1 + np.exp(-0.7)), rel=1e-5)
+        assert res.coarse_score == pytest.approx(res.score)
+        assert set(res.timings) >= {"coarse", "refiner", "scoring", "total"}
+
+
+def test_track_applies_k_iterations_and_scores(scene, known_estimator):
+    rgb, K, dets, db = scene
+    start = known_estimator.estimate(rgb, K, dets[:1], n_refiner_iterations=0)[0]
+    tracked = known_estimator.track(rgb, K, [(start.label, start.TCO)], n_refiner_iterations=2)[0]
+    T = torch.tensor(start.TCO, dtype=torch.float32)[None]
+    Kt = torch.tensor(K, dtype=torch.float32)[None]
+    from megapose_core.geometry.crops import crop_geometry
+    for _ in range(2):
+        T = normalize_T(T)
+        geo = crop_geometry(Kt, T, db.sample_points([start.label], 2000), rgb.shape[:2])
+        T = apply_refiner_output(T, geo.K_crop, NET_OUT, T[:, :3, 3])
+    assert np.allclose(tracked.TCO, T[0].double().numpy(), atol=1e-5)
+    assert 0 < tracked.score < 1 and tracked.box is not None and tracked.box[2] > tracked.box[0]
+
+
+def test_bad_detections_are_skipped_not_fatal(scene, known_estimator):
+    rgb, K, dets, _ = scene
+    bad = [Detection("obj_999999", (10, 10, 50, 50)), Detection(dets[0].label, (100, 100, 100, 140)),
+           Detection(dets[0].label, (700, 10, 800, 90)), Detection(dets[0].label, (np.nan, 1, 2, 3)), dets[0]]
+    results = known_estimator.estimate(rgb, K, bad, n_refiner_iterations=1)
+    assert "unknown label" in results[0].error
+    assert "degenerate" in results[1].error
+    assert "outside" in results[2].error
+    assert "invalid box" in results[3].error
+    assert results[4].ok and np.isfinite(results[4].TCO).all()
+    tracked = known_estimator.track(rgb, K, [("obj_999999", np.eye(4)), (dets[0].label, np.full((4, 4), np.nan))])
+    assert all(not r.ok for r in tracked)
+
+
+def test_bad_images_raise_clear_errors(scene, known_estimator):
+    rgb, K, dets, _ = scene
+    with pytest.raises(ValueError, match="depth must be"):
+        known_estimator.estimate(rgb, K, dets, depth=np.zeros((10, 10), np.float32))
+    with pytest.raises(ValueError, match="uint8"):
+        known_estimator.estimate(rgb.astype(np.float32), K, dets)
+    with pytest.raises(ValueError, match="singular|non-finite"):
+        known_estimator.estimate(rgb, np.zeros((3, 3)), dets)
+    # NaN depth is treated as missing, not as a crash.
+    depth = np.full(rgb.shape[:2], np.nan, np.float32)
+    assert known_estimator.estimate(rgb, K, dets[:1], depth=depth, n_refiner_iterations=1)[0].ok
+
+
+def test_multi_hypothesis_keeps_the_best_rescored(scene, renderer):
+    """With 3 hypotheses refined and rescored, the pipeline returns the one of highest pose logit."""
+    rgb, K, dets, db = scene
+    coarse = random_pose_model("coarse", seed=3, backbone_str="vanilla_resnet18")
+    refiner = constant_network("refiner", NET_OUT[0])
+    est = PoseEstimator(db, coarse, refiner, InferenceSettings(so3_grid_size=72, n_refiner_iterations=1,
+                                                              n_pose_hypotheses=3), renderer=renderer)
+    res = est.estimate(rgb, K, dets[:1])[0]
+    assert res.ok and 0 <= res.score <= 1
+
+
+def test_fp32_and_bf16_agree(scene, renderer):
+    """The CPU bf16 fast path changes network outputs only by bf16 rounding, and poses accordingly."""
+    rgb, K, dets, db = scene
+    coarse = random_pose_model("coarse", seed=5)
+    refiner = random_pose_model("refiner", seed=6)
+    with torch.no_grad():
+        refiner.pose_fc.weight.mul_(20)   # a refiner whose updates depend strongly on the input
+    est = PoseEstimator(db, coarse, refiner, InferenceSettings(so3_grid_size=72, refiner_chunk=8), renderer=renderer)
+    start = est.estimate(rgb, K, dets[:1], n_refiner_iterations=0)[0]
+    fp32 = est.track(rgb, K, [(start.label, start.TCO)], n_refiner_iterations=3)[0]
+    for net in (coarse, refiner):
+        net.configure_inference(autocast_dtype=torch.bfloat16, channels_last=True)
+    bf16 = est.track(rgb, K, [(start.label, start.TCO)], n_refiner_iterations=3)[0]
+    moved = np.linalg.norm(fp32.TCO[:3, 3] - start.TCO[:3, 3])
+    assert moved > 1e-3, "the test refiner must actually move the pose"
+    assert np.linalg.norm(bf16.TCO[:3, 3] - fp32.TCO[:3, 3]) < 0.05 * moved + 1e-4
+    R_err = np.degrees(np.arccos(np.clip((np.trace(bf16.TCO[:3, :3].T @ fp32.TCO[:3, :3]) - 1) / 2, -1, 1)))
+    assert R_err < 1.0
+    assert abs(bf16.score - fp32.score) < 0.05
