@@ -29,6 +29,7 @@ setup(
     entry_points={
         "console_scripts": [
             "megapose-bench = megapose_core.cli.bench:main",
+            "megapose-eval = megapose_core.cli.evaluate:main",
         ],
     },
 )

@@ -12,6 +12,7 @@ import sys
 
 BENCHMARKS = {
     "render": "megapose_core.benchmarks.render",
+    "eval_score": "megapose_core.benchmarks.eval_score",
 }
 
 

@@ -21,7 +21,7 @@ import dataclasses
 import json
 import math
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Iterable
 
 import numpy as np
 
@@ -445,10 +445,3 @@ class BopDataset:
         """(scene_id, im_id, obj_id) -> index into ``targets`` (unique: duplicates are rejected on load)."""
         return {(t.scene_id, t.im_id, t.obj_id): i for i, t in enumerate(self.targets)}
 
-
-def group_rows(keys: Sequence[tuple]) -> dict[tuple, list[int]]:
-    """key -> row indices in order (helper for grouping estimates by (scene, im, obj))."""
-    out: dict[tuple, list[int]] = {}
-    for i, k in enumerate(keys):
-        out.setdefault(k, []).append(i)
-    return out

@@ -2,8 +2,8 @@
 
 Conventions: R [P, 3, 3] model -> camera, t [P, 3] in mm, model points ``pts`` [N, 3] in mm (all
 vertices of ``models_eval``), K [P, 3, 3] (or [3, 3], broadcast). Every function returns [P] float64.
-All arithmetic is float64 like the toolkit; symmetries and points are processed at once per chunk of
-pairs (``chunk_elems`` bounds the temporaries, about 8 bytes x 3 x chunk_elems each).
+All arithmetic is float64 like the toolkit; all symmetries x all points are processed at once per
+chunk of (pair, symmetry) combinations (``chunk_elems`` points per chunk bounds the temporaries).
 
 Definitions (Hodan et al., BOP 2019 / ECCVW 2016; Hinterstoisser et al. ACCV 2012; Brachmann CVPR 2016):
 
@@ -19,15 +19,14 @@ overlap) are applied by :mod:`.scoring`, not here.
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from scipy.spatial import cKDTree
 
 DEFAULT_CHUNK_ELEMS = 2_000_000
+SYM_CHUNK_ELEMS = 1 << 16          # points per chunk for MSSD / MSPD (cache-sized temporaries)
 
 
-def _as_batch(R, t, P=None):
+def _as_batch(R, t):
     R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
     t = np.asarray(t, dtype=np.float64).reshape(-1, 3)
     if len(R) != len(t):
@@ -73,31 +72,42 @@ def _chunks(P, per_pair, chunk_elems):
         yield slice(start, min(P, start + step))
 
 
-def mssd(R_e, t_e, R_g, t_g, pts, sym_R, sym_t, chunk_elems: int = DEFAULT_CHUNK_ELEMS) -> np.ndarray:
-    """[P] Maximum Symmetry-aware Surface Distance (mm); sym_R [S, 3, 3], sym_t [S, 3] (identity included)."""
+def _flat_sym_poses(R_g, t_g, sym_R, sym_t):
+    """GT poses composed with every symmetry, flattened: [P * S, 3, 3], [P * S, 3], pair index [P * S]."""
+    P, S = len(R_g), len(sym_R)
+    R_gs, t_gs = _sym_poses(R_g, t_g, sym_R, sym_t)
+    return R_gs.reshape(P * S, 3, 3), t_gs.reshape(P * S, 3), np.repeat(np.arange(P), S)
+
+
+def mssd(R_e, t_e, R_g, t_g, pts, sym_R, sym_t, chunk_elems: int = SYM_CHUNK_ELEMS) -> np.ndarray:
+    """[P] Maximum Symmetry-aware Surface Distance (mm); sym_R [S, 3, 3], sym_t [S, 3] (identity included).
+
+    The P x S (pair, symmetry) combinations are processed in chunks of about ``chunk_elems`` points
+    (small, cache-resident temporaries: the fastest on CPU for both a few and hundreds of symmetries).
+    """
     R_e, t_e = _as_batch(R_e, t_e)
     R_g, t_g = _as_batch(R_g, t_g)
     pts_T = _check_pts(pts).T.copy()
     sym_R = np.asarray(sym_R, np.float64).reshape(-1, 3, 3)
     sym_t = np.asarray(sym_t, np.float64).reshape(-1, 3)
     P, S, N = len(R_e), len(sym_R), pts_T.shape[1]
-    out = np.empty(P)
-    for sl in _chunks(P, S * N, chunk_elems):
-        n = sl.stop - sl.start
-        est = _transform(R_e[sl], t_e[sl], pts_T)                                 # [n, 3, N]
-        R_gs, t_gs = _sym_poses(R_g[sl], t_g[sl], sym_R, sym_t)
-        gt = _transform(R_gs.reshape(n * S, 3, 3), t_gs.reshape(n * S, 3), pts_T).reshape(n, S, 3, N)
-        gt -= est[:, None]
-        sq = np.einsum("psdn,psdn->psn", gt, gt)                                  # [n, S, N]
-        out[sl] = np.sqrt(sq.max(axis=2)).min(axis=1)
-    return out
+    est = _transform(R_e, t_e, pts_T) if P * N <= 4 * DEFAULT_CHUNK_ELEMS else None
+    R_f, t_f, pair = _flat_sym_poses(R_g, t_g, sym_R, sym_t)
+    sq_max = np.empty(P * S)
+    for sl in _chunks(P * S, N, chunk_elems):
+        e = est[pair[sl]] if est is not None else _transform(R_e[pair[sl]], t_e[pair[sl]], pts_T)
+        d = _transform(R_f[sl], t_f[sl], pts_T)
+        d -= e
+        sq_max[sl] = np.einsum("mdn,mdn->mn", d, d).max(axis=1)
+    return np.sqrt(sq_max.reshape(P, S).min(axis=1))
 
 
 def _project(M, pts_h_T):
     """[B, 3, 4] projection matrices, [4, N] homogeneous points -> [B, 2, N] pixels."""
     B = len(M)
     x = (M.reshape(B * 3, 4) @ pts_h_T).reshape(B, 3, -1)
-    return x[:, :2] / x[:, 2:3]
+    with np.errstate(divide="ignore", invalid="ignore"):   # points at z = 0 give inf / NaN errors (misses)
+        return x[:, :2] / x[:, 2:3]
 
 
 def _proj_matrix(K, R, t):
@@ -105,7 +115,7 @@ def _proj_matrix(K, R, t):
     return K @ np.concatenate([R, t[..., None]], axis=-1)
 
 
-def mspd(R_e, t_e, R_g, t_g, K, pts, sym_R, sym_t, chunk_elems: int = DEFAULT_CHUNK_ELEMS) -> np.ndarray:
+def mspd(R_e, t_e, R_g, t_g, K, pts, sym_R, sym_t, chunk_elems: int = SYM_CHUNK_ELEMS) -> np.ndarray:
     """[P] Maximum Symmetry-aware Projection Distance (px, not yet scaled by 640 / image width)."""
     R_e, t_e = _as_batch(R_e, t_e)
     R_g, t_g = _as_batch(R_g, t_g)
@@ -115,18 +125,17 @@ def mspd(R_e, t_e, R_g, t_g, K, pts, sym_R, sym_t, chunk_elems: int = DEFAULT_CH
     sym_t = np.asarray(sym_t, np.float64).reshape(-1, 3)
     P, S, N = len(R_e), len(sym_R), len(pts)
     K = _K_batch(K, P)
-    out = np.empty(P)
-    for sl in _chunks(P, S * N, chunk_elems):
-        n = sl.stop - sl.start
-        est = _project(_proj_matrix(K[sl], R_e[sl], t_e[sl]), pts_h_T)             # [n, 2, N]
-        R_gs, t_gs = _sym_poses(R_g[sl], t_g[sl], sym_R, sym_t)
-        K_s = np.broadcast_to(K[sl][:, None], (n, S, 3, 3)).reshape(n * S, 3, 3)
-        gt = _project(_proj_matrix(K_s, R_gs.reshape(n * S, 3, 3), t_gs.reshape(n * S, 3)),
-                      pts_h_T).reshape(n, S, 2, N)
-        gt -= est[:, None]
-        sq = np.einsum("psdn,psdn->psn", gt, gt)
-        out[sl] = np.sqrt(sq.max(axis=2)).min(axis=1)
-    return out
+    M_e = _proj_matrix(K, R_e, t_e)                                                  # [P, 3, 4]
+    est = _project(M_e, pts_h_T) if P * N <= 4 * DEFAULT_CHUNK_ELEMS else None
+    R_f, t_f, pair = _flat_sym_poses(R_g, t_g, sym_R, sym_t)
+    M_g = _proj_matrix(K[pair], R_f, t_f)                                           # [P * S, 3, 4]
+    sq_max = np.empty(P * S)
+    for sl in _chunks(P * S, N, chunk_elems):
+        e = est[pair[sl]] if est is not None else _project(M_e[pair[sl]], pts_h_T)
+        d = _project(M_g[sl], pts_h_T)
+        d -= e
+        sq_max[sl] = np.einsum("mdn,mdn->mn", d, d).max(axis=1)
+    return np.sqrt(sq_max.reshape(P, S).min(axis=1))
 
 
 def add(R_e, t_e, R_g, t_g, pts, chunk_elems: int = DEFAULT_CHUNK_ELEMS) -> np.ndarray:
@@ -158,33 +167,41 @@ def proj(R_e, t_e, R_g, t_g, K, pts, chunk_elems: int = DEFAULT_CHUNK_ELEMS) -> 
     return out
 
 
-def adi(R_e, t_e, R_g, t_g, pts, tree: cKDTree | None = None, orthonormal_tol: float = 1e-4) -> np.ndarray:
+def adi(R_e, t_e, R_g, t_g, pts, tree: cKDTree | None = None, orthonormal_tol: float = 1e-4,
+        workers: int = 1, chunk_elems: int = DEFAULT_CHUNK_ELEMS) -> np.ndarray:
     """[P] ADI / ADD-S: mean over GT-posed points of the distance to the nearest estimate-posed point (mm).
 
     Nearest neighbours are searched in the model frame with one KD-tree of ``pts`` (built once per
     object, or passed as ``tree``): for an orthonormal R_e, the nearest estimate-posed point of g is
-    the one whose model point is nearest to R_e^T (g - t_e). The distance is then recomputed exactly
-    in the camera frame, as the toolkit computes it. Estimates whose R_e is not orthonormal within
-    ``orthonormal_tol`` get a camera-frame KD-tree of their own (exact, slower).
+    the one whose model point is nearest to R_e^T (g - t_e). The distance to that point is then
+    recomputed in the camera frame, as the toolkit computes it. Estimates whose R_e is not orthonormal
+    within ``orthonormal_tol`` get a camera-frame KD-tree of their own (exact, slower).
+    ``workers``: threads for the KD-tree queries (scipy ``cKDTree.query``).
     """
     R_e, t_e = _as_batch(R_e, t_e)
     R_g, t_g = _as_batch(R_g, t_g)
     pts = _check_pts(pts)
     if tree is None:
         tree = cKDTree(pts)
-    P = len(R_e)
+    P, N = len(R_e), len(pts)
+    pts_T = pts.T.copy()
     out = np.empty(P)
-    gram_err = np.abs(np.einsum("pji,pjk->pik", R_e, R_e) - np.eye(3)).max(axis=(1, 2))
-    for i in range(P):
-        g = pts @ R_g[i].T + t_g[i]                                   # [N, 3] GT-posed points
-        if gram_err[i] <= orthonormal_tol:
-            _, idx = tree.query((g - t_e[i]) @ R_e[i], k=1)          # rows: R_e^T (g - t_e)
-            e = pts[idx] @ R_e[i].T + t_e[i]
-            out[i] = np.sqrt(((g - e) ** 2).sum(axis=1)).mean()
-        else:
-            est = pts @ R_e[i].T + t_e[i]
-            d, _ = cKDTree(est).query(g, k=1)
-            out[i] = d.mean()
+    gram_err = np.abs(np.einsum("pji,pjk->pik", R_e, R_e) - np.eye(3)).max(axis=(1, 2)) if P else np.zeros(0)
+    fast = np.flatnonzero(gram_err <= orthonormal_tol)
+    for sl in _chunks(len(fast), N, chunk_elems):
+        ids = fast[sl]
+        g = _transform(R_g[ids], t_g[ids], pts_T)                                   # [n, 3, N] GT-posed
+        local = np.einsum("pji,pjn->pin", R_e[ids], g - t_e[ids][:, :, None])      # R_e^T (g - t_e)
+        _, nn = tree.query(local.transpose(0, 2, 1).reshape(-1, 3), k=1, workers=workers)
+        nn = nn.reshape(len(ids), N)
+        e = _transform(R_e[ids], t_e[ids], pts_T)                                   # [n, 3, N] est-posed
+        e_nn = np.take_along_axis(e, nn[:, None, :], axis=2)
+        d = g - e_nn
+        out[ids] = np.sqrt(np.einsum("pdn,pdn->pn", d, d)).mean(axis=1)
+    for i in np.flatnonzero(gram_err > orthonormal_tol):
+        g = pts @ R_g[i].T + t_g[i]
+        d, _ = cKDTree(pts @ R_e[i].T + t_e[i]).query(g, k=1, workers=workers)
+        out[i] = d.mean()
     return out
 
 

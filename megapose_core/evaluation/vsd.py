@@ -114,9 +114,14 @@ class ProjectDepthRenderer:
             TCO = np.tile(np.eye(4), (n, 1, 1))
             TCO[:, :3, :3] = R[sl]
             TCO[:, :3, 3] = t[sl] / 1000.0
-            res = self._renderer.render([self._labels[obj_id]] * n, torch.as_tensor(TCO, dtype=torch.float32),
-                                        torch.as_tensor(K[sl], dtype=torch.float32),
-                                        resolution=(int(size_hw[0]), int(size_hw[1])))
-            depth = res.depth.detach().cpu().numpy().astype(np.float64)[:, 0] * 1000.0
+            labels = [self._labels[obj_id]] * n
+            TCO_t = torch.as_tensor(TCO, dtype=torch.float32)
+            K_t = torch.as_tensor(K[sl], dtype=torch.float32)
+            hw = (int(size_hw[0]), int(size_hw[1]))
+            if hasattr(self._renderer, "render_depth"):      # depth-only pass when the renderer has one
+                depth_m = self._renderer.render_depth(labels, TCO_t, K_t, hw)
+            else:
+                depth_m = self._renderer.render(labels, TCO_t, K_t, resolution=hw).depth
+            depth = depth_m.detach().cpu().numpy().astype(np.float64)[:, 0] * 1000.0
             out[sl] = depth
         return out
