@@ -16,6 +16,7 @@ import os
 import pickle
 import re
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Tuple, Union
 
@@ -73,17 +74,19 @@ def read_checkpoint(path: PathLike) -> Tuple[Dict[str, torch.Tensor], Optional[i
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint file at {path}")
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # torch warns about protocol > 2 pickles; not actionable
+            warnings.filterwarnings("ignore", message="Detected pickle protocol")
+            obj = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
-        if "weights only load failed" in str(e).lower() or "weights_only" in str(e).lower():
-            raise UnsafeCheckpointError(
-                f"refused to load {path}: the file needs arbitrary code to unpickle (it references "
-                "Python objects beyond tensors and plain containers), so it was read with "
-                "torch.load(weights_only=True) and refused; nothing in it was run. Only load "
-                "checkpoints you trust, and re-save them as {'state_dict': ..., 'epoch': int}. "
-                f"Details: {str(e).splitlines()[0] if str(e) else type(e).__name__}"
-            ) from None
-        raise CheckpointError(f"cannot read checkpoint {path}: {e}") from e
+        if "weights only load failed" not in str(e).lower():
+            raise CheckpointError(f"cannot read checkpoint {path}: {e}") from None
+        raise UnsafeCheckpointError(
+            f"refused to load {path}: the file needs arbitrary code to unpickle (it references "
+            "Python objects beyond tensors and plain containers, or it is not a torch checkpoint), "
+            "so torch.load(weights_only=True) refused it and nothing in it was run. Only use "
+            "checkpoints from a trusted source, saved as {'state_dict': {name: tensor}, 'epoch': int}. "
+            f"Reason: {_weights_only_reason(str(e))}"
+        ) from None
     except (RuntimeError, EOFError, OSError, ValueError) as e:
         raise CheckpointError(f"cannot read checkpoint {path}: {e}") from e
 
@@ -105,6 +108,14 @@ def read_checkpoint(path: PathLike) -> Tuple[Dict[str, torch.Tensor], Optional[i
     if bad:
         raise CheckpointError(f"{path}: state_dict entries that are not tensors: {bad[:5]}")
     return dict(state_dict), epoch
+
+
+def _weights_only_reason(message: str) -> str:
+    lines = [line.strip() for line in message.splitlines() if line.strip()]
+    for line in lines:
+        if "GLOBAL" in line or "nsupported" in line or "not an allowed" in line:
+            return line
+    return lines[-1] if lines else "unknown"
 
 
 def change_keys_of_older_models(state_dict: Mapping[str, Any]) -> Dict[str, Any]:
@@ -215,22 +226,32 @@ def load_pose_model(run_dir: PathLike, device: Union[str, torch.device] = "cpu")
 _YAML_SCALARS = (str, int, float, bool, type(None))
 
 
-def _plain(value: Any) -> Tuple[bool, Any]:
-    """(ok, value) with tuples → lists; ok=False for anything safe_dump would not write plainly."""
+def _plain(value: Any, _seen: Optional[Dict[int, Tuple[bool, Any]]] = None) -> Tuple[bool, Any]:
+    """(ok, value) with tuples → lists; ok=False for what safe_dump would not write plainly
+    (objects, bytes, cycles). Shared containers are converted once and stay shared."""
     if isinstance(value, _YAML_SCALARS):
         return True, value
-    if isinstance(value, (list, tuple)):
-        items = [_plain(v) for v in value]
-        return all(ok for ok, _ in items), [v for _, v in items]
+    seen: Dict[int, Tuple[bool, Any]] = {} if _seen is None else _seen
+    if not isinstance(value, (list, tuple, Mapping)):
+        return False, None
+    if id(value) in seen:
+        return seen[id(value)]
+    seen[id(value)] = (False, None)  # reached again while converting itself: a cycle
+    result: Tuple[bool, Any]
     if isinstance(value, Mapping):
         out = {}
+        result = (True, out)
         for k, v in value.items():
-            ok, pv = _plain(v)
+            ok, pv = _plain(v, seen)
             if not isinstance(k, str) or not ok:
-                return False, None
+                result = (False, None)
+                break
             out[k] = pv
-        return True, out
-    return False, None
+    else:
+        items = [_plain(v, seen) for v in value]
+        result = (all(ok for ok, _ in items), [v for _, v in items])
+    seen[id(value)] = result
+    return result
 
 
 def _config_yaml_dict(config: PoseModelConfig) -> Dict[str, Any]:

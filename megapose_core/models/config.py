@@ -78,13 +78,13 @@ def _plain_mapping(loader: yaml.SafeLoader, node: yaml.MappingNode):
         key = loader.construct_object(key_node, deep=True)
         if isinstance(key, (list, dict)):  # unhashable keys (e.g. a tagged tuple) become strings
             key = repr(key)
-        data[key] = loader.construct_object(value_node, deep=True)
+        data[key] = loader.construct_object(value_node)  # shallow: recursive anchors resolve
 
 
 def _plain_sequence(loader: yaml.SafeLoader, node: yaml.SequenceNode):
     data: list = []
     yield data
-    data.extend(loader.construct_object(child, deep=True) for child in node.value)
+    data.extend(loader.construct_object(child) for child in node.value)
 
 
 _REDUCE_KEYS = {"args", "kwds", "state", "listitems", "dictitems"}
@@ -106,10 +106,17 @@ def _reduce_form(loader: yaml.SafeLoader, node: yaml.Node):
     if not keys or not set(keys) <= _REDUCE_KEYS:
         yield from _plain_mapping(loader, node)
         return
-    if "state" in keys or "dictitems" in keys:
+    nodes = dict(zip(keys, (v for _, v in node.value)))
+    state_node = nodes.get("state")
+    if "dictitems" not in nodes and isinstance(state_node, yaml.MappingNode):
+        # The common case: the object's state is a mapping. Share that dict (built shallowly, so
+        # anchors that point back at this object resolve to it).
+        yield loader.construct_object(state_node)
+        return
+    if state_node is not None or "dictitems" in nodes:
         merged: Dict[Any, Any] = {}
         yield merged
-        parts = {k: loader.construct_object(v, deep=True) for k, (_, v) in zip(keys, node.value)}
+        parts = {k: loader.construct_object(v, deep=True) for k, v in nodes.items()}
         state, dictitems = parts.get("state"), parts.get("dictitems")
         if isinstance(state, list) and len(state) == 2 and all(
             isinstance(s, (dict, type(None))) for s in state
@@ -123,7 +130,7 @@ def _reduce_form(loader: yaml.SafeLoader, node: yaml.Node):
         return
     items: list = []
     yield items
-    parts = {k: loader.construct_object(v, deep=True) for k, (_, v) in zip(keys, node.value)}
+    parts = {k: loader.construct_object(v, deep=True) for k, v in nodes.items()}
     source = parts.get("listitems") if parts.get("listitems") is not None else parts.get("args")
     if isinstance(source, list):
         items.extend(source)
@@ -169,32 +176,39 @@ PlainYamlLoader.add_multi_constructor(_PY, _python_tag)
 PlainYamlLoader.add_constructor(None, _unknown_tag)
 
 
-def _unwrap_omegaconf(value: Any, _active: Optional[set] = None) -> Any:
-    """Collapse a pickled-OmegaConf state (``_content`` / ``_val`` / ``_metadata``) to plain data."""
-    active = set() if _active is None else _active
-    if isinstance(value, (dict, list)):
-        if id(value) in active:  # recursive anchor: cut the cycle
-            return None
-        active.add(id(value))
-        try:
-            if isinstance(value, dict):
-                markers = {"_metadata", "_parent", "_flags_cache"}
-                if "_content" in value and markers & set(value):
-                    return _unwrap_omegaconf(value["_content"], active)
-                if "_val" in value and markers & set(value):
-                    return _unwrap_omegaconf(value["_val"], active)
-                return {k: _unwrap_omegaconf(v, active) for k, v in value.items()}
-            return [_unwrap_omegaconf(v, active) for v in value]
-        finally:
-            active.discard(id(value))
-    return value
+def _unwrap_omegaconf(value: Any, memo: Optional[Dict[int, Any]] = None) -> Any:
+    """Collapse a pickled-OmegaConf state (``_content`` / ``_val`` / ``_metadata``) to plain data.
+
+    Shared (aliased) containers stay shared, so an alias bomb cannot blow up; cycles stay cycles.
+    """
+    memo = {} if memo is None else memo
+    if not isinstance(value, (dict, list)):
+        return value
+    if id(value) in memo:
+        return memo[id(value)]
+    if isinstance(value, dict):
+        markers = {"_metadata", "_parent", "_flags_cache"}
+        inner = "_content" if "_content" in value else "_val" if "_val" in value else None
+        if inner is not None and markers & set(value):
+            memo[id(value)] = None  # a node reached again through its own content
+            memo[id(value)] = result = _unwrap_omegaconf(value[inner], memo)
+            return result
+        out: Dict[Any, Any] = {}
+        memo[id(value)] = out
+        for k, v in value.items():
+            out[k] = _unwrap_omegaconf(v, memo)
+        return out
+    items: list = []
+    memo[id(value)] = items
+    items.extend(_unwrap_omegaconf(v, memo) for v in value)
+    return items
 
 
 def parse_config_yaml(text: str) -> Dict[str, Any]:
     """Parse the text of a run's config.yaml (plain, OmegaConf-written or Python-tagged) to a dict."""
     try:
         data = yaml.load(text, Loader=PlainYamlLoader)  # noqa: S506 - PlainYamlLoader is a SafeLoader
-    except yaml.YAMLError as e:
+    except (yaml.YAMLError, ValueError, TypeError) as e:
         raise ConfigError(f"config.yaml is not valid YAML: {e}") from e
     data = _unwrap_omegaconf(data)
     if not isinstance(data, dict):
