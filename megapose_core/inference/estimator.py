@@ -154,7 +154,7 @@ class PoseEstimator:
         merged = dataclasses.replace(base, **settings)
         autocast = resolve_dtype(dtype, device)
         for net in (coarse, refiner):
-            net.configure_inference(autocast_dtype=autocast, channels_last=autocast is not None)
+            net.configure_inference(autocast_dtype=autocast, channels_last=True)
         return cls(mesh_db, coarse, refiner, merged, device=device, model_name=model)
 
     # -- facts -------------------------------------------------------------------------------------
