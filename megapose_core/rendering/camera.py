@@ -7,12 +7,13 @@ Conventions (official ``Panda3dCameraData``, spec §4.7, golden renders README n
   i + 0.5 (no half-pixel correction, like the official renderer);
 * z_near = 0.1 m, z_far = 10 m;
 * row 0 of the read-back is the top of the image: we map v (y down) straight to window y, so the
-  first row GL returns is v in [0, 1). This mirrors the image, hence the winding; rendering is
-  two-sided, so it does not matter.
+  first row GL returns is v in [0, 1). This mirrors the image vertically, so faces wound
+  counter-clockwise seen from outside appear clockwise in the window (the renderer culls with
+  ``glFrontFace(GL_CW)`` where culling is exact).
 
-The views of a batch are stacked vertically in one framebuffer ("atlas"): slot s of n covers window
-rows [s * H, (s + 1) * H). The band is folded into the clip matrix, and two clip planes cut what
-falls outside it, so a single viewport and a single instanced draw serve every view of a mesh.
+The views of a batch are stacked vertically in one framebuffer ("atlas"): view j of a chunk is
+drawn with the viewport (and scissor) of window rows [j H, (j + 1) H), which is how one read-back
+returns [n H, W] rows that are already n images.
 """
 from __future__ import annotations
 
@@ -49,31 +50,16 @@ def projection_from_K(K: np.ndarray, height: int, width: int, z_near: float = Z_
     return P
 
 
-def band_projection(P: np.ndarray, slots: np.ndarray, n_slots: int) -> np.ndarray:
-    """[B, 4, 4] clip matrices of full viewports → the same squeezed into band ``slots[b]`` of ``n_slots``.
+def view_matrices(TCO: np.ndarray, K: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-view shader matrices, float32.
 
-    For a clip point (x, y, z, w) of the view, the atlas y is y / n + w (2 s + 1 - n) / n, which maps
-    y_ndc in [-1, 1] onto the band's share of the atlas; x, z, w (hence clipping and depth) are unchanged.
-    """
-    slots = np.asarray(slots, dtype=np.float64)
-    out = P.copy()
-    out[:, 1] = P[:, 1] / n_slots + P[:, 3] * ((2.0 * slots + 1.0 - n_slots) / n_slots)[:, None]
-    return out
-
-
-def view_uniforms(TCO: np.ndarray, K: np.ndarray, slots: np.ndarray, n_slots: int, height: int,
-                  width: int) -> np.ndarray:
-    """Per-view shader data, [B, 9, 4] float32 rows (the ``View`` struct of ``shaders/mesh.vert``).
-
-    Rows 0-3: clip_from_object = band_projection(P) @ TCO; rows 4-5: clip planes w + y >= 0 and
-    w - y >= 0 of the un-squeezed view (its band); rows 6-8: normal matrix, the Panda eye axes times
-    the inverse transpose of the rotation block (Panda uses the inverse-transpose normal matrix).
+    Returns:
+        clip_from_object [B, 4, 4] = projection_from_K(K) @ TCO, and normal_matrix [B, 3, 3] = Panda eye
+        axes @ inverse-transpose of the rotation block (Panda transforms normals by the inverse
+        transpose; TCO may be slightly non-orthonormal).
     """
     TCO = np.asarray(TCO, dtype=np.float64)
-    P = projection_from_K(K, height, width)
-    clip_from_object = band_projection(P, slots, n_slots) @ TCO
-    view_clip = P @ TCO
-    planes = np.stack([view_clip[:, 3] + view_clip[:, 1], view_clip[:, 3] - view_clip[:, 1]], axis=1)
+    clip_from_object = projection_from_K(K, height, width) @ TCO
     normal_matrix = PANDA_FROM_OPENCV @ np.linalg.inv(TCO[:, :3, :3]).transpose(0, 2, 1)
-    normal_rows = np.concatenate([normal_matrix, np.zeros((len(TCO), 3, 1))], axis=2)
-    return np.concatenate([clip_from_object, planes, normal_rows], axis=1).astype(np.float32)
+    return (np.ascontiguousarray(clip_from_object, dtype=np.float32),
+            np.ascontiguousarray(normal_matrix, dtype=np.float32))

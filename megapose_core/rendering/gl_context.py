@@ -12,7 +12,7 @@ import threading
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")  # must precede the first `import OpenGL`
 
-_lock = threading.RLock()
+lock = threading.RLock()  # held while the context is current (one render at a time per process)
 _context: "GLContext | None" = None
 
 
@@ -40,7 +40,6 @@ class GLContext:
         self.gl_version = GL.glGetString(GL.GL_VERSION).decode()
         self.gl_renderer = GL.glGetString(GL.GL_RENDERER).decode()
         self.max_texture_size = int(GL.glGetIntegerv(GL.GL_MAX_TEXTURE_SIZE))
-        self.max_uniform_block_size = int(GL.glGetIntegerv(GL.GL_MAX_UNIFORM_BLOCK_SIZE))
         self.max_viewport_height = int(GL.glGetIntegerv(GL.GL_MAX_VIEWPORT_DIMS)[1])
 
     def make_current(self) -> None:
@@ -65,5 +64,3 @@ def get_context() -> GLContext:
         _context = GLContext(os.environ.get("PYOPENGL_PLATFORM", "egl").lower())
     return _context
 
-
-lock = _lock

@@ -13,6 +13,8 @@ import numpy as np
 from OpenGL import GL
 
 from megapose_core.meshes import Mesh
+from megapose_core.rendering.draw_order import cache_friendly_order
+from megapose_core.rendering.orientation import orient_closed_mesh
 
 VERTEX_DTYPE = np.dtype([("position", np.float32, 3), ("normal", np.float32, 3),
                          ("color", np.uint8, 4), ("uv", np.float32, 2)])
@@ -37,13 +39,28 @@ def interleave_vertices(mesh: Mesh) -> np.ndarray:
 
 
 class GpuMesh:
-    """GL objects of one mesh; ``draw(n_instances)`` draws it with the currently bound program."""
+    """GL objects of one mesh; ``bind()`` then ``draw()`` draws it with the current program and uniforms.
+
+    Attributes:
+        closed: True when the faces were wound consistently outward (counter-clockwise seen from
+            outside), so back faces may be culled for views that see the mesh from outside.
+        aabb: [2, 3] float64 min / max corners in the object frame (metres).
+    """
 
     def __init__(self, mesh: Mesh, use_mipmaps: bool = True):
-        vertices = interleave_vertices(mesh)
-        indices = np.ascontiguousarray(mesh.faces, dtype=np.uint32).reshape(-1)
-        if indices.size and indices.max() >= len(vertices):
-            raise ValueError(f"mesh {mesh.label!r} has face indices beyond its {len(vertices)} vertices")
+        faces = np.asarray(mesh.faces, dtype=np.int64)
+        if faces.size and (faces.min() < 0 or faces.max() >= len(mesh.vertices)):
+            raise ValueError(f"mesh {mesh.label!r} has face indices outside its {len(mesh.vertices)} vertices")
+        # Two-sided images do not depend on winding, so re-winding closed meshes changes nothing
+        # but lets the renderer cull back faces (see orientation.py).
+        oriented = orient_closed_mesh(mesh.vertices, faces)
+        self.closed = oriented is not None
+        if oriented is not None:
+            faces = oriented
+        vertex_order, faces = cache_friendly_order(np.asarray(mesh.vertices), faces)
+        self.aabb = np.stack([mesh.vertices[vertex_order].min(0), mesh.vertices[vertex_order].max(0)])
+        vertices = interleave_vertices(mesh)[vertex_order]
+        indices = np.ascontiguousarray(faces, dtype=np.uint32).reshape(-1)
         self.label = mesh.label
         self.n_indices = int(indices.size)
         self.vao = GL.glGenVertexArrays(1)
@@ -66,15 +83,29 @@ class GpuMesh:
         if mesh.texture is not None and mesh.uv is not None:
             self.texture = _upload_texture(mesh.texture, use_mipmaps)
 
-    def draw(self, n_instances: int) -> None:
+    def bind(self) -> None:
         GL.glBindVertexArray(self.vao)
-        GL.glDrawElementsInstanced(GL.GL_TRIANGLES, self.n_indices, GL.GL_UNSIGNED_INT, None, n_instances)
+        if self.texture is not None:
+            GL.glActiveTexture(GL.GL_TEXTURE0)
+            GL.glBindTexture(GL.GL_TEXTURE_2D, self.texture)
+
+    def draw(self) -> None:
+        GL.glDrawElements(GL.GL_TRIANGLES, self.n_indices, GL.GL_UNSIGNED_INT, None)
 
     def delete(self) -> None:
         GL.glDeleteVertexArrays(1, [self.vao])
         GL.glDeleteBuffers(2, [self.vbo, self.ibo])
         if self.texture is not None:
             GL.glDeleteTextures([self.texture])
+
+
+TEXTURE_MAX_ANISOTROPY = 0x84FE  # GL 4.6 / EXT_texture_filter_anisotropic
+
+
+def _has_anisotropic_filtering() -> bool:
+    names = (GL.glGetStringi(GL.GL_EXTENSIONS, i) for i in range(GL.glGetIntegerv(GL.GL_NUM_EXTENSIONS)))
+    return any(name in (b"GL_EXT_texture_filter_anisotropic", b"GL_ARB_texture_filter_anisotropic")
+               for name in names)
 
 
 def _upload_texture(image: np.ndarray, use_mipmaps: bool) -> int:
@@ -93,9 +124,11 @@ def _upload_texture(image: np.ndarray, use_mipmaps: bool) -> int:
     GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_WRAP_S, GL.GL_REPEAT)
     GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_WRAP_T, GL.GL_REPEAT)
     GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_MAG_FILTER, GL.GL_LINEAR)
-    if use_mipmaps:  # official PRC: texture-minfilter mipmap (trilinear)
+    if use_mipmaps:  # official PRC: texture-minfilter mipmap (trilinear), texture-anisotropic-degree 16
         GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_MIN_FILTER, GL.GL_LINEAR_MIPMAP_LINEAR)
         GL.glGenerateMipmap(GL.GL_TEXTURE_2D)
+        if _has_anisotropic_filtering():
+            GL.glTexParameterf(GL.GL_TEXTURE_2D, TEXTURE_MAX_ANISOTROPY, 16.0)
     else:
         GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_MIN_FILTER, GL.GL_LINEAR)
     GL.glBindTexture(GL.GL_TEXTURE_2D, 0)

@@ -1,20 +1,23 @@
-"""The batch renderer: B (label, TCO, K) views → RGB, normals and metric depth, one GL pass per batch.
+"""The batch renderer: B (label, TCO, K) views → RGB, normals and metric depth, in one GL pass.
 
 How a batch is drawn (all GL work is ours, on top of pyrender's headless context: pyrender's scene
-machinery re-uploads per scene and its default PBR shader is 3-4x slower than these shaders):
+machinery rebuilds per scene and its default PBR shader is 3-4x slower than these shaders):
 
 1. the views are split into chunks that fit the atlas framebuffer (``max_atlas_pixels``);
-2. a chunk's views are stacked vertically in the atlas, view j of the chunk in rows [j H, (j + 1) H);
-   their uniforms (clip matrix squeezed into the band, band clip planes, normal matrix) go into one
-   uniform buffer;
-3. views of the same mesh are one instanced draw call (instance → view through the uniform buffer);
-4. one ``glReadPixels`` per attachment returns [n H, W] rows that are already [n, H, W] images.
+2. view j of a chunk is drawn into window rows [j H, (j + 1) H) of the atlas (viewport + scissor),
+   RGB, normals and depth at once, one channel per colour attachment (``shaders/``, ``framebuffer.py``);
+3. every ``views_per_flush`` views a ``glFlush`` hands the binned triangles to llvmpipe's rasteriser
+   threads, so they rasterise while this thread bins the next views;
+4. one ``glReadPixels`` per channel returns a [n H, W] plane that is already [n, H, W] images.
 
 Meshes are uploaded once (construction or :meth:`Renderer.add_meshes`); only poses and intrinsics
-travel per call.
+travel per call. Back faces are culled where that gives the official two-sided image (closed meshes
+seen from outside, ``orientation.py``), which halves llvmpipe's rasterisation work. No MSAA: the
+official App asks for 4x, but its llvmpipe read-back showed none (sample 0 only, golden README note 2).
 """
 from __future__ import annotations
 
+import ctypes
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -22,17 +25,18 @@ import torch
 
 from megapose_core.meshes import Mesh, MeshDatabase
 from megapose_core.rendering import gl_context  # first: picks PYOPENGL_PLATFORM before OpenGL loads
-from megapose_core.rendering.camera import view_uniforms
-from megapose_core.rendering.framebuffer import DEPTH, NORMALS, RGB, AtlasFramebuffer
+from megapose_core.rendering.camera import Z_NEAR, view_matrices
+from megapose_core.rendering.framebuffer import DEPTH, NORMAL_PLANES, RGB_PLANES, AtlasFramebuffer
 from megapose_core.rendering.gpu_mesh import GpuMesh
 from megapose_core.rendering.output import RenderOutput
-from megapose_core.rendering.shader_program import VIEWS_BLOCK_BINDING, MeshProgram
+from megapose_core.rendering.shader_program import MeshProgram
 from OpenGL import GL
+from OpenGL.raw.GL.VERSION.GL_2_0 import glUniformMatrix3fv as _raw_uniform_matrix3
+from OpenGL.raw.GL.VERSION.GL_2_0 import glUniformMatrix4fv as _raw_uniform_matrix4
 
 OUTPUTS = ("rgb", "normals", "depth")
-VIEW_STRUCT_BYTES = 9 * 16        # std140 size of `View` in shaders/mesh.vert
-MAX_VIEWS_PER_DRAW = 256
 DEFAULT_MAX_ATLAS_PIXELS = 32 * 240 * 320
+DEFAULT_VIEWS_PER_FLUSH = 8
 
 
 class Renderer:
@@ -41,26 +45,27 @@ class Renderer:
     Args:
         meshes: a :class:`MeshDatabase` (or meshes) uploaded now; more with :meth:`add_meshes`.
         max_atlas_pixels: framebuffer budget; larger batches are rendered in several chunks.
+        views_per_flush: views binned before the rasteriser threads are started on them.
         use_mipmaps: trilinear texture minification like the official PRC (``texture-minfilter mipmap``).
+        cull_back_faces: cull back faces where that gives the two-sided image (closed meshes seen
+            from outside); about 2x faster. False: always two-sided, like the official renderer.
     """
 
     def __init__(self, meshes: MeshDatabase | Iterable[Mesh] | None = None, *,
-                 max_atlas_pixels: int = DEFAULT_MAX_ATLAS_PIXELS, use_mipmaps: bool = True):
-        self._use_mipmaps = use_mipmaps
+                 max_atlas_pixels: int = DEFAULT_MAX_ATLAS_PIXELS,
+                 views_per_flush: int = DEFAULT_VIEWS_PER_FLUSH, use_mipmaps: bool = True,
+                 cull_back_faces: bool = True):
         self._max_atlas_pixels = int(max_atlas_pixels)
-        self._meshes: dict = {}
+        self._views_per_flush = max(1, int(views_per_flush))
+        self._use_mipmaps = use_mipmaps
+        self._cull_back_faces = bool(cull_back_faces)
+        self._meshes: dict[str, GpuMesh] = {}
         with gl_context.lock:
             self._context = gl_context.get_context()
             self._context.make_current()
             try:
-                self._max_views = min(MAX_VIEWS_PER_DRAW, self._context.max_uniform_block_size // VIEW_STRUCT_BYTES)
-                self._program = MeshProgram(self._max_views, depth_only=False)
-                self._depth_program = MeshProgram(self._max_views, depth_only=True)
+                self._programs = {variant: MeshProgram(variant) for variant in ("depth", "colored", "textured")}
                 self._framebuffer = AtlasFramebuffer()
-                self._views_ubo = GL.glGenBuffers(1)
-                GL.glBindBuffer(GL.GL_UNIFORM_BUFFER, self._views_ubo)
-                GL.glBufferData(GL.GL_UNIFORM_BUFFER, self._max_views * VIEW_STRUCT_BYTES, None, GL.GL_DYNAMIC_DRAW)
-                GL.glBindBufferBase(GL.GL_UNIFORM_BUFFER, VIEWS_BLOCK_BINDING, self._views_ubo)
                 if meshes is not None:
                     self._upload(meshes)
             finally:
@@ -77,7 +82,7 @@ class Renderer:
         return self._context.description
 
     def add_meshes(self, meshes: MeshDatabase | Iterable[Mesh]) -> None:
-        """Upload meshes whose labels are new (labels already uploaded are kept as they are)."""
+        """Upload meshes whose labels are new (labels already uploaded keep their mesh)."""
         with gl_context.lock:
             self._context.make_current()
             try:
@@ -120,10 +125,9 @@ class Renderer:
         if unknown:
             raise ValueError(f"unknown object label(s) {unknown}; the renderer has {self.labels}")
         batch = len(labels)
-        device = TCO.device
-        result = {name: torch.zeros((batch, 1 if name == "depth" else 3, height, width), dtype=torch.float32)
+        result = {name: torch.empty((batch, 1 if name == "depth" else 3, height, width), dtype=torch.float32)
                   for name in outputs}
-        views_per_chunk = max(1, min(self._max_views, self._context.max_viewport_height // height,
+        views_per_chunk = max(1, min(self._context.max_viewport_height // height,
                                      self._context.max_texture_size // height,
                                      self._max_atlas_pixels // (height * width)))
         with gl_context.lock:
@@ -138,8 +142,8 @@ class Renderer:
         for name in ("rgb", "normals"):
             if name in result:
                 result[name].div_(255.0)  # uint8 / 255 like the official renderer
-        if device.type != "cpu":
-            result = {name: t.to(device) for name, t in result.items()}
+        if TCO.device.type != "cpu":
+            result = {name: t.to(TCO.device) for name, t in result.items()}
         return RenderOutput(rgb=result.get("rgb"), normals=result.get("normals"), depth=result.get("depth"))
 
     def render_depth(self, labels: Sequence[str], TCO: torch.Tensor, K: torch.Tensor,
@@ -152,48 +156,63 @@ class Renderer:
         """Draw n views into the atlas and copy them into ``out`` ([n, C, H, W] slices of the result)."""
         n = len(labels)
         rows = n * height
-        # Group views by mesh: uniform slot i holds view order[i], drawn in atlas band order[i].
-        order = np.array(sorted(range(n), key=lambda i: labels[i]), dtype=np.int64)
-        uniforms = view_uniforms(TCO[order], K[order], order, n, height, width)
         depth_only = set(out) == {"depth"}
-        program = self._depth_program if depth_only else self._program
+        clip_from_object, normal_matrix = view_matrices(TCO, K, height, width)
+        cull = self._may_cull(labels, TCO)
 
         fb = self._framebuffer
         fb.ensure_size(width, rows)
         fb.begin(width, rows, depth_only)
         GL.glEnable(GL.GL_DEPTH_TEST)
         GL.glDepthFunc(GL.GL_LESS)
-        GL.glDisable(GL.GL_CULL_FACE)  # official: set_two_sided(True)
         GL.glDisable(GL.GL_BLEND)
-        GL.glEnable(GL.GL_CLIP_DISTANCE0)
-        GL.glEnable(GL.GL_CLIP_DISTANCE1)
-        GL.glUseProgram(program.program)
-        GL.glBindBuffer(GL.GL_UNIFORM_BUFFER, self._views_ubo)
-        GL.glBufferSubData(GL.GL_UNIFORM_BUFFER, 0, uniforms.nbytes, uniforms)
-        first = 0
-        sorted_labels = [labels[i] for i in order]
-        while first < n:
-            label = sorted_labels[first]
-            count = 1
-            while first + count < n and sorted_labels[first + count] == label:
-                count += 1
-            mesh = self._meshes[label]
-            GL.glUniform1i(program.first_view, first)
-            if not depth_only:
-                GL.glUniform1i(program.use_texture, int(mesh.texture is not None))
-                GL.glActiveTexture(GL.GL_TEXTURE0)
-                GL.glBindTexture(GL.GL_TEXTURE_2D, mesh.texture or 0)
-            mesh.draw(count)
-            first += count
+        # Outward counter-clockwise faces look clockwise in our window (image v down = window y up).
+        GL.glFrontFace(GL.GL_CW)
+        GL.glCullFace(GL.GL_BACK)
+        program = mesh = culling = None
+        # Views of the same mesh one after the other (fewer state changes); band j stays view j.
+        for count, j in enumerate(sorted(range(n), key=lambda i: (labels[i], bool(cull[i])))):
+            if mesh is not self._meshes[labels[j]]:
+                mesh = self._meshes[labels[j]]
+                variant = "depth" if depth_only else ("colored" if mesh.texture is None else "textured")
+                if program is not self._programs[variant]:
+                    program = self._programs[variant]
+                    GL.glUseProgram(program.program)
+                mesh.bind()
+            if culling is not bool(cull[j]):
+                # Official renders are two-sided; culling gives the same image for closed meshes seen from outside.
+                culling = bool(cull[j])
+                (GL.glEnable if culling else GL.glDisable)(GL.GL_CULL_FACE)
+            GL.glViewport(0, j * height, width, height)
+            GL.glScissor(0, j * height, width, height)
+            _raw_uniform_matrix4(program.clip_from_object, 1, GL.GL_TRUE,
+                                 ctypes.c_void_p(clip_from_object[j].ctypes.data))
+            if program.normal_matrix >= 0:
+                _raw_uniform_matrix3(program.normal_matrix, 1, GL.GL_TRUE,
+                                     ctypes.c_void_p(normal_matrix[j].ctypes.data))
+            mesh.draw()
+            if (count + 1) % self._views_per_flush == 0:
+                GL.glFlush()  # start rasterising these views while the next ones are binned
         GL.glBindVertexArray(0)
 
-        # Band j of the atlas is view j: [n H, W, ...] rows reshape to [n, H, W, ...] images.
-        for name, index in (("rgb", RGB), ("normals", NORMALS)):
+        # Band j of the atlas is view j: a [n H, W] plane is [n, H, W] images of one channel.
+        for name, planes in (("rgb", RGB_PLANES), ("normals", NORMAL_PLANES)):
             if name in out:
-                pixels = torch.from_numpy(fb.read(index, width, rows)).view(n, height, width, 4)
-                out[name].copy_(pixels[..., :3].permute(0, 3, 1, 2))
+                for channel, index in enumerate(planes):
+                    out[name][:, channel].copy_(torch.from_numpy(fb.read(index, width, rows)).view(n, height, width))
         if "depth" in out:
             out["depth"].copy_(torch.from_numpy(fb.read(DEPTH, width, rows)).view(n, 1, height, width))
+
+    def _may_cull(self, labels: list[str], TCO: np.ndarray) -> np.ndarray:
+        """[n] bool: back faces may be culled (closed mesh whose bounding box is beyond the near plane)."""
+        if not self._cull_back_faces:
+            return np.zeros(len(labels), bool)
+        lo = np.stack([self._meshes[label].aabb[0] for label in labels])
+        hi = np.stack([self._meshes[label].aabb[1] for label in labels])
+        closed = np.array([self._meshes[label].closed for label in labels])
+        row_z = TCO[:, 2, :3]
+        z_min = TCO[:, 2, 3] + np.minimum(row_z * lo, row_z * hi).sum(axis=1)
+        return closed & (z_min > Z_NEAR * (1.0 + 1e-3))
 
     def close(self) -> None:
         """Free this renderer's GL objects (the process's context stays for other renderers)."""
@@ -205,10 +224,9 @@ class Renderer:
                 for mesh in self._meshes.values():
                     mesh.delete()
                 self._meshes.clear()
-                self._program.delete()
-                self._depth_program.delete()
+                for program in self._programs.values():
+                    program.delete()
                 self._framebuffer.delete()
-                GL.glDeleteBuffers(1, [self._views_ubo])
             finally:
                 self._context.release()
         del self._framebuffer

@@ -6,7 +6,7 @@ from pathlib import Path
 from OpenGL import GL
 
 SHADER_DIR = Path(__file__).resolve().parent / "shaders"
-VIEWS_BLOCK_BINDING = 0
+VARIANTS = {"depth": "#define DEPTH_ONLY\n", "colored": "", "textured": "#define TEXTURED\n"}
 
 
 def _compile(stage: int, source: str, name: str) -> int:
@@ -21,12 +21,14 @@ def _compile(stage: int, source: str, name: str) -> int:
 
 
 class MeshProgram:
-    """The mesh program, full (RGB + normals + depth) or depth-only, with its uniform locations."""
+    """One variant of the mesh program with its uniform locations.
 
-    def __init__(self, max_views: int, depth_only: bool):
-        header = "#version 330 core\n" f"#define MAX_VIEWS {max_views}\n"
-        if depth_only:
-            header += "#define DEPTH_ONLY\n"
+    Variants: "depth" (metric depth only), "colored" (RGB from vertex colours + normals + depth),
+    "textured" (RGB from the texture times the vertex colours + normals + depth).
+    """
+
+    def __init__(self, variant: str):
+        header = "#version 330 core\n" + VARIANTS[variant]
         stages = [(GL.GL_VERTEX_SHADER, "mesh.vert"), (GL.GL_FRAGMENT_SHADER, "mesh.frag")]
         shaders = [_compile(stage, header + (SHADER_DIR / name).read_text(), name) for stage, name in stages]
         self.program = GL.glCreateProgram()
@@ -38,14 +40,13 @@ class MeshProgram:
             GL.glDeleteShader(shader)
         if not GL.glGetProgramiv(self.program, GL.GL_LINK_STATUS):
             raise RuntimeError("GLSL link error:\n" + GL.glGetProgramInfoLog(self.program).decode(errors="replace"))
-        block = GL.glGetUniformBlockIndex(self.program, "Views")
-        GL.glUniformBlockBinding(self.program, block, VIEWS_BLOCK_BINDING)
-        self.first_view = GL.glGetUniformLocation(self.program, "u_first_view")
-        self.use_texture = GL.glGetUniformLocation(self.program, "u_use_texture")
-        GL.glUseProgram(self.program)
-        if not depth_only:
-            GL.glUniform1i(GL.glGetUniformLocation(self.program, "u_texture"), 0)
-        GL.glUseProgram(0)
+        self.variant = variant
+        self.clip_from_object = GL.glGetUniformLocation(self.program, "u_clip_from_object")
+        self.normal_matrix = GL.glGetUniformLocation(self.program, "u_normal_matrix")  # -1 for "depth"
+        if variant == "textured":
+            GL.glUseProgram(self.program)
+            GL.glUniform1i(GL.glGetUniformLocation(self.program, "u_texture"), 0)  # texture unit 0
+            GL.glUseProgram(0)
 
     def delete(self) -> None:
         GL.glDeleteProgram(self.program)
