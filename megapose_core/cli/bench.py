@@ -13,6 +13,7 @@ import sys
 BENCHMARKS = {
     "render": "megapose_core.benchmarks.render",
     "eval_score": "megapose_core.benchmarks.eval_score",
+    "pipeline": "megapose_core.benchmarks.pipeline",
 }
 
 

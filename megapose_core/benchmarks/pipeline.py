@@ -1,0 +1,96 @@
+"""Pipeline speed: one tracking step, a full estimate (coarse grid + refiner), peak memory.
+
+Scene: a real LM-O image and mesh (image 3 of scene 2, object 5) when the shared data folder exists
+(``--data``, ``$MEGAPOSE_SHARED_DIR`` or ``../shared`` beside the checkout), else the example bundled
+with the package.
+"""
+from __future__ import annotations
+
+import json
+import os
+import resource
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--model", default="auto",
+                        help="'auto' (embedded default if installed, else random ResNet-34), 'default', 'random', "
+                             "or an official name with --models-dir")
+    parser.add_argument("--models-dir", default=None)
+    parser.add_argument("--data", default=None, help="a shared/ folder holding data/lmo")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--dtype", default="auto", choices=["auto", "fp32", "bf16"])
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--so3-grid-size", type=int, default=576)
+    parser.add_argument("--n-refiner-iterations", type=int, default=5)
+    parser.add_argument("--track-steps", type=int, default=30)
+    parser.add_argument("--skip-estimate", action="store_true", help="only time the tracking step")
+
+
+def _lmo_scene(data: str | None):
+    candidates = [data, os.environ.get("MEGAPOSE_SHARED_DIR"), Path(__file__).resolve().parents[2].parent / "shared"]
+    for c in candidates:
+        if c and (Path(c) / "data/lmo/test/000002/rgb/000003.png").is_file():
+            root = Path(c) / "data/lmo"
+            import cv2
+            rgb = cv2.imread(str(root / "test/000002/rgb/000003.png"))[:, :, ::-1].copy()
+            cam = json.loads((root / "test/000002/scene_camera.json").read_text())["3"]
+            gt = json.loads((root / "test/000002/scene_gt.json").read_text())["3"]
+            info = json.loads((root / "test/000002/scene_gt_info.json").read_text())["3"]
+            k = next(i for i, g in enumerate(gt) if g["obj_id"] == 5)
+            x, y, w, h = info[k]["bbox_obj"]
+            T = np.eye(4)
+            T[:3, :3] = np.array(gt[k]["cam_R_m2c"]).reshape(3, 3)
+            T[:3, 3] = np.array(gt[k]["cam_t_m2c"]) / 1000
+            return root / "models", "obj_000005", rgb, np.array(cam["cam_K"]).reshape(3, 3), (x, y, x + w, y + h), T, "lmo"
+    from ..examples import bundled_example
+    ex = bundled_example()
+    return ex.meshes_dir, ex.label, ex.rgb, ex.K, ex.box, ex.TCO, "bundled"
+
+
+def run(args) -> dict:
+    import torch
+    from ..inference.estimator import Detection, PoseEstimator
+    from ..inference.runtime import configure_runtime, resolve_dtype
+    from ..models.embedded import embedded_run_dirs
+
+    threads = configure_runtime(args.threads)
+    meshes_dir, label, rgb, K, box, TCO_gt, scene = _lmo_scene(args.data)
+    model = args.model
+    if model == "auto":
+        model = "default" if (embedded_run_dirs()[0] / "checkpoint.pth.tar").is_file() else "random"
+    est = PoseEstimator.create(meshes_dir, model=model, models_dir=args.models_dir, device=args.device,
+                               labels=[label], dtype=args.dtype, num_threads=threads,
+                               so3_grid_size=args.so3_grid_size, n_refiner_iterations=args.n_refiner_iterations)
+    result = {"benchmark": "pipeline", "device": args.device, "scene": scene, "model": model,
+              "backbone": est.refiner_model.backbone_str, "threads": threads,
+              "dtype": "bf16" if resolve_dtype(args.dtype, args.device) is not None else "fp32",
+              "so3_grid_size": args.so3_grid_size}
+    # Tracking: 1 refiner iteration (4 renders) + the coarse score (1 render), from a pose near GT.
+    start = TCO_gt.copy()
+    start[:3, 3] += [0.005, -0.004, 0.01]
+    times = []
+    for i in range(args.track_steps + 3):
+        t = time.perf_counter()
+        r = est.track(rgb, K, [(label, start)], n_refiner_iterations=1)[0]
+        if i >= 3:   # warm-up: first calls create the oneDNN kernels and GL buffers
+            times.append(time.perf_counter() - t)
+    result["track_iter_ms"] = round(1000 * statistics.median(times), 2)
+    result["track_iter_ms_p90"] = round(1000 * float(np.percentile(times, 90)), 2)
+    result["track_hz"] = round(1.0 / statistics.median(times), 1)
+    if not args.skip_estimate:
+        est.estimate(rgb, K, [Detection(label, box)], n_refiner_iterations=1)   # warm-up
+        t = time.perf_counter()
+        r = est.estimate(rgb, K, [Detection(label, box)])[0]
+        result["estimate_s"] = round(time.perf_counter() - t, 3)
+        result["coarse_s"] = round(r.timings["coarse"], 3)
+        result["refiner_s"] = round(r.timings["refiner"], 3)
+        result["scoring_s"] = round(r.timings["scoring"], 3)
+        err = np.linalg.norm(r.TCO[:3, 3] - TCO_gt[:3, 3])
+        result["estimate_translation_error_m"] = round(float(err), 4)
+    result["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+    return result
