@@ -30,6 +30,7 @@ setup(
         "console_scripts": [
             "megapose-bench = megapose_core.cli.bench:main",
             "megapose-eval = megapose_core.cli.evaluate:main",
+            "megapose-infer = megapose_core.cli.infer:main",
         ],
     },
 )
