@@ -31,6 +31,7 @@ setup(
             "megapose-bench = megapose_core.cli.bench:main",
             "megapose-eval = megapose_core.cli.evaluate:main",
             "megapose-infer = megapose_core.cli.infer:main",
+            "megapose-train = megapose_core.cli.train:main",
         ],
     },
 )
