@@ -22,7 +22,7 @@ PY="$VENV/bin/python"
 
 # 2. Pinned dependencies (re-installed only when a requirements file changes).
 stamp="$VENV/.megapose_requirements.sha256"
-want="$(cat requirements/*.txt scripts/setup.sh | sha256sum | cut -d' ' -f1)"
+want="$(cat requirements/*.txt scripts/setup.sh setup.py | sha256sum | cut -d' ' -f1)"
 if [ "$(cat "$stamp" 2>/dev/null || true)" != "$want" ]; then
   say "installing pinned Python dependencies (a few minutes on a fresh machine)"
   "$PY" -m pip install -q --disable-pip-version-check -r requirements/core.txt -r requirements/ros.txt -r requirements/train.txt -r requirements/test.txt
