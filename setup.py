@@ -11,7 +11,7 @@ setup(
     version="0.1.0",
     packages=find_packages(include=["megapose_core", "megapose_core.*", "msg_adapters", "msg_adapters.*",
                                     "megapose_ros", "megapose_ros.*"]),
-    package_data={"megapose_core": ["data/*.npz", "data/*.json", "data/models/*/*", "data/examples/*/*",
+    package_data={"megapose_core": ["data/*.npz", "data/*.json", "data/*.md", "data/models/*/*", "data/examples/*/*",
                                     "data/examples/*/*/*", "data/examples/*/*/*/*",
                                     "rendering/shaders/*.vert", "rendering/shaders/*.frag"]},
     include_package_data=True,
