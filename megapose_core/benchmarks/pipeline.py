@@ -29,6 +29,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--n-refiner-iterations", type=int, default=5)
     parser.add_argument("--track-steps", type=int, default=30)
     parser.add_argument("--skip-estimate", action="store_true", help="only time the tracking step")
+    parser.add_argument("--compile", action="store_true", help="torch.compile the backbones")
 
 
 def _lmo_scene(data: str | None):
@@ -65,11 +66,12 @@ def run(args) -> dict:
         model = "default" if (embedded_run_dirs()[0] / "checkpoint.pth.tar").is_file() else "random"
     est = PoseEstimator.create(meshes_dir, model=model, models_dir=args.models_dir, device=args.device,
                                labels=[label], dtype=args.dtype, num_threads=threads,
-                               so3_grid_size=args.so3_grid_size, n_refiner_iterations=args.n_refiner_iterations)
+                               so3_grid_size=args.so3_grid_size, n_refiner_iterations=args.n_refiner_iterations,
+                               compile=args.compile)
     result = {"benchmark": "pipeline", "device": args.device, "scene": scene, "model": model,
               "backbone": est.refiner_model.backbone_str, "threads": threads,
               "dtype": "bf16" if resolve_dtype(args.dtype, args.device) is not None else "fp32",
-              "so3_grid_size": args.so3_grid_size}
+              "so3_grid_size": args.so3_grid_size, "compiled": bool(args.compile)}
     # Tracking: 1 refiner iteration (4 renders) + the coarse score (1 render), from a pose near GT.
     start = TCO_gt.copy()
     start[:3, 3] += [0.005, -0.004, 0.01]

@@ -121,7 +121,7 @@ class PoseEstimator:
     def create(cls, meshes_dir: str | Path, mesh_units: str = "mm", model: str = "default",
                models_dir: str | Path | None = None, device: str = "cpu", use_depth: bool = False,
                labels: Sequence[str] | None = None, dtype: str = "auto", num_threads: int | None = None,
-               **settings) -> "PoseEstimator":
+               compile: bool = False, **settings) -> "PoseEstimator":
         """Estimator from a meshes folder and a model name.
 
         Args:
@@ -132,6 +132,8 @@ class PoseEstimator:
             use_depth: run ICP on depth when the model asks for it (named ``-icp``) — depth must then be given.
             dtype: "fp32", "bf16" (autocast) or "auto" (bf16 on CPUs with native bf16, fp32 elsewhere).
             num_threads: torch intra-op threads (default: all cores).
+            compile: wrap the backbones in ``torch.compile`` (faster steady state; the first calls of
+                each batch size compile, which takes a minute on CPU).
             settings: overrides of :class:`InferenceSettings` fields.
         """
         from ..models import load_named_model, random_pose_model
@@ -155,6 +157,8 @@ class PoseEstimator:
         autocast = resolve_dtype(dtype, device)
         for net in (coarse, refiner):
             net.configure_inference(autocast_dtype=autocast, channels_last=True)
+            if compile:
+                net.backbone = torch.compile(net.backbone, dynamic=False)
         return cls(mesh_db, coarse, refiner, merged, device=device, model_name=model)
 
     # -- facts -------------------------------------------------------------------------------------
