@@ -28,6 +28,7 @@ setup(
     tests_require=["pytest"],
     entry_points={
         "console_scripts": [
+            "pose_node = megapose_ros.pose_node:main",
             "megapose-bench = megapose_core.cli.bench:main",
             "megapose-eval = megapose_core.cli.evaluate:main",
             "megapose-infer = megapose_core.cli.infer:main",

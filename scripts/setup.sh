@@ -49,12 +49,28 @@ if ! ldconfig -p | grep -q 'libEGL_mesa\|libOSMesa'; then
 fi
 
 # 4. ROS workspace: colcon builds the package (ament_python) and any interface packages under ros_interfaces/.
+# A real vision_msgs (e.g. a ROS install on this machine) wins over the copy carried in ros_interfaces/.
+ws_stripped() { printf '%s' "${1:-}" | tr ':' '\n' | grep -v "^$ROOT/install/" | paste -sd: -; }
+real_vision_msgs=0
+if PYTHONPATH="$(ws_stripped "${PYTHONPATH:-}")" LD_LIBRARY_PATH="$(ws_stripped "${LD_LIBRARY_PATH:-}")" "$PY" -c \
+    'from vision_msgs.msg import Detection2DArray as M; M.__class__.__import_type_support__()' >/dev/null 2>&1; then
+  real_vision_msgs=1
+fi
 colcon_paths=(.)
 for d in ros_interfaces/*/; do
-  if [ -f "$d/package.xml" ]; then colcon_paths+=("${d%/}"); fi
+  if [ ! -f "$d/package.xml" ]; then continue; fi
+  if [ "$real_vision_msgs" = 1 ] && [ "$(basename "$d")" = vision_msgs ]; then
+    say "vision_msgs is already available outside this workspace: not building ros_interfaces/vision_msgs"
+    rm -rf "$ROOT/install/vision_msgs" "$ROOT/build/vision_msgs"; continue
+  fi
+  colcon_paths+=("${d%/}")
 done
 bstamp="$ROOT/install/.megapose_build.sha256"
-bwant="$( (echo "$want"; cat package.xml setup.py setup.cfg; if [ -d ros_interfaces ]; then find ros_interfaces -type f | sort | xargs -r cat; fi) | sha256sum | cut -d' ' -f1)"
+bwant="$( (echo "$want" "real_vision_msgs=$real_vision_msgs"; cat package.xml setup.py setup.cfg
+           if [ -d ros_interfaces ]; then find ros_interfaces -type f | sort | xargs -r cat; fi
+           # install/ holds a copy of the Python packages: rebuild it when their sources change.
+           find megapose_core megapose_ros msg_adapters -type f \( -name '*.py' -o -name '*.npz' -o -name '*.frag' \
+             -o -name '*.vert' -o -name '*.json' \) | sort | xargs -r sha256sum) | sha256sum | cut -d' ' -f1)"
 if [ "$(cat "$bstamp" 2>/dev/null || true)" != "$bwant" ] || [ ! -d install ]; then
   say "colcon build (${colcon_paths[*]})"
   ( export AMENT_PREFIX_PATH="$VENV"; source "$VENV/bin/activate";

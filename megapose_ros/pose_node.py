@@ -1,0 +1,420 @@
+"""ROS 2 node: 6D poses of known meshes from an image, its camera_info and 2D detections (MegaPose).
+
+Subscribes (relative names, remappable): image (sensor_msgs/Image), camera_info (sensor_msgs/CameraInfo),
+detections (vision_msgs/Detection2DArray), depth (sensor_msgs/Image, only with use_depth). The streams are
+matched by header stamp; a single worker thread processes the newest complete set (older ones are dropped
+and counted) and publishes, each with the header of the input image:
+  /megapose/poses       geometry_msgs/PoseStamped, one per object per processed frame
+  /megapose/detections  vision_msgs/Detection3DArray
+  /megapose/markers     visualization_msgs/MarkerArray
+  /megapose/overlay     sensor_msgs/Image (with publish_overlay)
+and /diagnostics (diagnostic_msgs/DiagnosticArray) every second. Service ~/reset (std_srvs/Trigger)
+forgets the tracks. Bad input never stops the node: the frame is skipped, a throttled warning names the
+problem and the diagnostics count it.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+import time
+from collections import Counter
+from functools import partial
+from typing import Any
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.exceptions import ParameterUninitializedException
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from sensor_msgs.msg import CameraInfo, Image
+from std_srvs.srv import Trigger
+from vision_msgs.msg import Detection2DArray, Detection3DArray
+from visualization_msgs.msg import MarkerArray
+
+from megapose_ros.flow import KeyedThrottle, LatestSlot, RateMeter
+from megapose_ros.overlay import draw_overlay
+from megapose_ros.time_sync import ApproximateTimeSync
+from megapose_ros.tracking import PoseTracker
+from msg_adapters.camera_info import camera_info_has_distortion, camera_info_to_K
+from msg_adapters.detections import detections_to_boxes_checked
+from msg_adapters.diagnostics import make_diagnostic_array
+from msg_adapters.image import depth_to_numpy, image_to_numpy, numpy_to_image
+from msg_adapters.markers import MeshResource, poses_to_marker_array
+from msg_adapters.poses import ObjectPose, pose_to_msg, poses_to_detection3d_array
+
+NODE_NAME = "megapose"
+SHUTDOWN_JOIN_S = 1.0  # the worker gets this long to finish its frame; SIGINT/SIGTERM exit within 2 s
+
+# name -> (default, description). Types follow the defaults; `labels` is a string array.
+PARAMETERS: dict[str, tuple[Any, str]] = {
+    "meshes_dir": ("", "Folder of object meshes: <label>.ply|obj|... or <label>/<one mesh file> (required)."),
+    "mesh_units": ("mm", "Units of the mesh files: mm | m."),
+    "mode": ("estimate", "estimate: full estimate on every frame; track: refine each object from its previous "
+             "pose, full estimate only for new or lost objects."),
+    "device": ("cpu", "Torch device: cpu | cuda | cuda:N."),
+    "model": ("default", "Model: 'default' (the bundled one) or an official name such as megapose-1.0-RGB "
+              "(then its checkpoints are read from models_dir)."),
+    "models_dir": ("", "Folder holding the official checkpoints (megapose-models/<run_id>/); empty = the "
+                   "estimator's default."),
+    "n_refiner_iterations": (5, "Refiner iterations of a full estimate."),
+    "track_refiner_iterations": (1, "Refiner iterations per frame for a tracked object (mode track)."),
+    "score_threshold": (0.3, "Mode track: an object whose pose score falls below this is re-initialised from "
+                        "its detection (or dropped when it has none)."),
+    "lost_after_frames": (10, "Mode track: a tracked object is dropped after this many frames in a row "
+                          "without a detection of its label."),
+    "reinit_iou_threshold": (0.3, "Mode track: re-initialise an object when the IoU between its detection box "
+                             "and the box of its projected pose is below this."),
+    "use_depth": (False, "Also subscribe to depth (16UC1 mm or 32FC1 m) and give it to the estimator."),
+    "labels": (Parameter.Type.STRING_ARRAY, "Only these labels are estimated (empty or unset = all)."),
+    "sync_tolerance_s": (0.01, "Largest stamp difference (s) between the image and the other streams of a set."),
+    "sync_queue_size": (10, "Messages kept per stream while waiting for a complete set."),
+    "reliable_qos": (False, "Subscribe with reliable QoS instead of the sensor-data (best effort) profile."),
+    "publish_overlay": (False, "Publish /megapose/overlay, the input image with the estimated objects drawn."),
+    "num_threads": (0, "Torch CPU threads (0 = torch default)."),
+    "diagnostics_period_s": (1.0, "Period of the /diagnostics message (s)."),
+    "warn_throttle_s": (5.0, "At most one warning per problem kind per this many seconds."),
+}
+
+
+class ConfigError(ValueError):
+    """A parameter value the node cannot run with."""
+
+
+class PoseNode(Node):
+    """Parameters, subscriptions, stamp sync, one worker thread, publishers, ~/reset and diagnostics."""
+
+    def __init__(self, **node_kwargs):
+        super().__init__(NODE_NAME, **node_kwargs)
+        for name, (default, description) in PARAMETERS.items():
+            self.declare_parameter(name, default, ParameterDescriptor(description=description, read_only=True))
+        self.cfg = self._read_config()
+
+        # Statistics, shared between the callbacks, the worker and the diagnostics timer.
+        self._lock = threading.Lock()
+        self._image_rate, self._output_rate = RateMeter(), RateMeter()
+        self._problems: Counter = Counter()
+        self._last_error, self._last_error_time = "", 0.0
+        self._frames_processed = 0
+        self._latency_s = self._processing_s = float("nan")
+        self._n_objects = 0
+        self._state = "starting"  # starting | loading | ready | failed
+        self._throttle = KeyedThrottle(self.cfg["warn_throttle_s"])
+
+        # Inputs: sync -> one-slot mailbox -> worker.
+        streams = ["image", "camera_info", "detections"] + (["depth"] if self.cfg["use_depth"] else [])
+        self._sync = ApproximateTimeSync(streams, self.cfg["sync_tolerance_s"], self.cfg["sync_queue_size"])
+        self._slot = LatestSlot()
+        if self.cfg["reliable_qos"]:
+            qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        else:
+            qos = qos_profile_sensor_data
+        types = {"image": Image, "camera_info": CameraInfo, "detections": Detection2DArray, "depth": Image}
+        self._subs = [self.create_subscription(types[s], s, partial(self._on_message, s), qos) for s in streams]
+
+        # Outputs.
+        self._pub_pose = self.create_publisher(PoseStamped, "/megapose/poses", 10)
+        self._pub_det = self.create_publisher(Detection3DArray, "/megapose/detections", 10)
+        self._pub_markers = self.create_publisher(MarkerArray, "/megapose/markers", 10)
+        self._pub_overlay = (self.create_publisher(Image, "/megapose/overlay", qos_profile_sensor_data)
+                             if self.cfg["publish_overlay"] else None)
+        self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._marker_ids: set[int] = set()
+        self._distortion_warned = False
+        self._mesh_resources: dict = {}
+
+        self._reset_requested = threading.Event()
+        self._srv_reset = self.create_service(Trigger, "~/reset", self._on_reset)
+        self._diag_timer = self.create_timer(self.cfg["diagnostics_period_s"], self._publish_diagnostics)
+
+        self._stop = threading.Event()
+        self._tracker = None
+        self._worker = threading.Thread(target=self._worker_main, name="megapose_worker", daemon=True)
+        self._worker.start()
+        self.get_logger().info(
+            f"mode={self.cfg['mode']} model={self.cfg['model']} device={self.cfg['device']} inputs={streams} "
+            f"({'reliable' if self.cfg['reliable_qos'] else 'sensor-data'} QoS)")
+
+    # ----------------------------------------------------------------- configuration
+    def _read_config(self) -> dict[str, Any]:
+        cfg = {}
+        for name in PARAMETERS:
+            try:
+                cfg[name] = self.get_parameter(name).value
+            except ParameterUninitializedException:  # declared by type only (labels) and not set
+                cfg[name] = None
+        cfg["labels"] = [str(x) for x in (cfg["labels"] or []) if str(x)]
+        cfg["models_dir"] = cfg["models_dir"] or None
+        checks = [
+            (bool(cfg["meshes_dir"]), "meshes_dir is required"),
+            (cfg["mesh_units"] in ("mm", "m"), f"mesh_units must be mm or m, got {cfg['mesh_units']!r}"),
+            (cfg["mode"] in ("estimate", "track"), f"mode must be estimate or track, got {cfg['mode']!r}"),
+            (cfg["device"] == "cpu" or str(cfg["device"]).startswith("cuda"),
+             f"device must be cpu, cuda or cuda:N, got {cfg['device']!r}"),
+            (cfg["n_refiner_iterations"] >= 0, "n_refiner_iterations must be >= 0"),
+            (cfg["track_refiner_iterations"] >= 0, "track_refiner_iterations must be >= 0"),
+            (cfg["lost_after_frames"] >= 1, "lost_after_frames must be >= 1"),
+            (0.0 <= cfg["reinit_iou_threshold"] <= 1.0, "reinit_iou_threshold must be in [0, 1]"),
+            (cfg["sync_tolerance_s"] >= 0, "sync_tolerance_s must be >= 0"),
+            (cfg["sync_queue_size"] >= 1, "sync_queue_size must be >= 1"),
+            (cfg["num_threads"] >= 0, "num_threads must be >= 0"),
+            (cfg["diagnostics_period_s"] > 0, "diagnostics_period_s must be > 0"),
+        ]
+        errors = [msg for ok, msg in checks if not ok]
+        if errors:
+            raise ConfigError("; ".join(errors))
+        return cfg
+
+    # ----------------------------------------------------------------- problems
+    def _problem(self, kind: str, text: str, warn: bool = True) -> None:
+        """Count a problem of `kind`, keep it as the last error, warn at most once per throttle period."""
+        with self._lock:
+            self._problems[kind] += 1
+            self._last_error, self._last_error_time = f"{kind}: {text}", time.monotonic()
+        if warn and self._throttle.allow(kind):
+            n = self._throttle.take_suppressed(kind)
+            self.get_logger().warning(f"{kind}: {text}" + (f" ({n} similar since the last warning)" if n else ""))
+
+    # ----------------------------------------------------------------- callbacks
+    def _on_message(self, stream: str, msg: Any) -> None:
+        if stream == "image":
+            self._image_rate.tick()
+        try:
+            match = self._sync.push(stream, msg)
+        except Exception as e:  # e.g. a message without a header stamp
+            self._problem("sync", f"{stream}: {type(e).__name__}: {e}")
+            return
+        if match is not None:
+            self._slot.put(match)
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        self._reset_requested.set()
+        response.success = True
+        response.message = "tracks are forgotten before the next frame"
+        return response
+
+    # ----------------------------------------------------------------- worker
+    def _setup_estimator(self) -> None:
+        """Runs in the worker thread: imports and creates the estimator (slow: loads the networks)."""
+        cfg = self.cfg
+        # Lazy: heavy (torch, renderer), and the node module must import without it.
+        from megapose_core.inference.estimator import Detection, PoseEstimator
+        est = PoseEstimator.create(meshes_dir=cfg["meshes_dir"], mesh_units=cfg["mesh_units"], model=cfg["model"],
+                                   models_dir=cfg["models_dir"], device=cfg["device"], use_depth=cfg["use_depth"],
+                                   num_threads=cfg["num_threads"] or None)
+        if getattr(est, "requires_depth", False) and not cfg["use_depth"]:
+            raise ConfigError(f"model {cfg['model']!r} needs depth: set use_depth:=true")
+        unknown = [l for l in cfg["labels"] if l not in set(est.labels)]
+        if unknown:
+            self._problem("config", f"labels {unknown} have no mesh in {cfg['meshes_dir']}")
+        self._tracker = PoseTracker(
+            est, mode=cfg["mode"], score_threshold=cfg["score_threshold"], lost_after_frames=cfg["lost_after_frames"],
+            reinit_iou_threshold=cfg["reinit_iou_threshold"], n_refiner_iterations=cfg["n_refiner_iterations"],
+            track_refiner_iterations=cfg["track_refiner_iterations"],
+            make_detection=Detection)
+        self._mesh_resources = self._find_mesh_resources()
+
+    def _find_mesh_resources(self) -> dict:
+        """label -> MeshResource (file:// URI and scale) for the RViz markers; {} (cubes) if not found."""
+        from megapose_core.meshes import UNIT_SCALES, find_mesh_files
+        try:
+            files = find_mesh_files(self.cfg["meshes_dir"])
+        except ValueError:
+            return {}
+        scale = UNIT_SCALES[self.cfg["mesh_units"]]
+        return {label: MeshResource(path.resolve().as_uri(), scale) for label, path in files.items()}
+
+    def _worker_main(self) -> None:
+        self._state = "loading"
+        try:
+            self._setup_estimator()
+        except Exception as e:  # the node stays up and reports it
+            self._state = "failed"
+            self._problem("estimator_setup", f"{type(e).__name__}: {e}", warn=False)
+            self.get_logger().error(f"estimator setup failed, no poses will be published: {type(e).__name__}: {e}")
+            return
+        self._state = "ready"
+        self.get_logger().info("estimator ready")
+        while not self._stop.is_set():
+            frame = self._slot.get(timeout=0.2)
+            if frame is None:
+                continue
+            if self._reset_requested.is_set():
+                self._reset_requested.clear()
+                self._tracker.reset()
+                self.get_logger().info("tracks reset")
+            try:
+                self._process(frame)
+            except Exception as e:  # last line of defence: never let the worker die
+                self._problem("internal", f"{type(e).__name__}: {e}")
+
+    def _convert_inputs(self, frame: dict[str, Any]):
+        """Messages -> (rgb, K, boxes, depth) or None (the problem reported)."""
+        try:
+            rgb = image_to_numpy(frame["image"])
+        except ValueError as e:
+            return self._problem("image", str(e))
+        try:
+            K, (h, w) = camera_info_to_K(frame["camera_info"])
+        except ValueError as e:
+            return self._problem("camera_info", str(e))
+        if not self._distortion_warned and camera_info_has_distortion(frame["camera_info"]):
+            self._distortion_warned = True
+            self.get_logger().warning("camera_info has non-zero distortion: MegaPose expects an undistorted image, "
+                                      "subscribe to the rectified stream (image_rect)")
+        if rgb.shape[:2] != (h, w):
+            return self._problem("size_mismatch", f"image is {rgb.shape[1]}x{rgb.shape[0]} but camera_info is {w}x{h}")
+        depth = None
+        if self.cfg["use_depth"]:
+            try:
+                depth = depth_to_numpy(frame["depth"])
+            except ValueError as e:
+                return self._problem("depth", str(e))
+            if depth.shape != (h, w):
+                return self._problem("size_mismatch",
+                                     f"depth is {depth.shape[1]}x{depth.shape[0]} but image is {w}x{h}")
+            if not (depth > 0).any():
+                return self._problem("depth", "depth image has no valid (finite, > 0) pixel")
+        boxes, rejected = detections_to_boxes_checked(frame["detections"], (h, w))
+        for reason in rejected:
+            self._problem("detection", reason)
+        if self.cfg["labels"]:
+            boxes = [b for b in boxes if b.label in self.cfg["labels"]]
+        return rgb, K, boxes, depth
+
+    def _process(self, frame: dict[str, Any]) -> None:
+        t0 = time.monotonic()
+        inputs = self._convert_inputs(frame)
+        if inputs is None:
+            return
+        rgb, K, boxes, depth = inputs
+        try:
+            out = self._tracker.step(rgb, K, boxes, depth)
+        except Exception as e:
+            return self._problem("estimator", f"{type(e).__name__}: {e}")
+        for p in out.problems:
+            self._problem("label" if p.startswith("unknown label") else "estimate", p)
+        self._publish(frame["image"].header, out.objects, rgb, K)
+        now = self.get_clock().now().nanoseconds
+        stamp = frame["image"].header.stamp
+        with self._lock:
+            self._frames_processed += 1
+            self._n_objects = len(out.objects)
+            self._processing_s = time.monotonic() - t0
+            self._latency_s = (now - (stamp.sec * 1_000_000_000 + stamp.nanosec)) / 1e9
+        self._output_rate.tick()
+
+    def _publish(self, header, tracks, rgb, K) -> None:
+        objects = [ObjectPose(t.label, t.TCO, t.score, self._tracker.extents(t.label), t.track_id) for t in tracks]
+        try:
+            for obj in objects:
+                self._pub_pose.publish(pose_to_msg(obj.TCO, header))
+            self._pub_det.publish(poses_to_detection3d_array(objects, header))
+            markers, self._marker_ids = poses_to_marker_array(objects, header, self._marker_ids, self._mesh_resources)
+            self._pub_markers.publish(markers)
+            if self._pub_overlay is not None:
+                image = draw_overlay(rgb, K, [(o.label, o.TCO, o.extents, o.score) for o in objects])
+                self._pub_overlay.publish(numpy_to_image(image, "rgb8", header))
+        except Exception as e:  # e.g. a non-rigid pose, or publishing during shutdown
+            if not self._stop.is_set():
+                self._problem("publish", f"{type(e).__name__}: {e}")
+
+    # ----------------------------------------------------------------- diagnostics
+    def diagnostics_status(self) -> dict[str, Any]:
+        """The status dict of /diagnostics (see msg_adapters.diagnostics.make_diagnostic_status)."""
+        sync = self._sync.stats
+        with self._lock:
+            recent_error = self._last_error and time.monotonic() - self._last_error_time < 2 * self._throttle.period_s
+            values = {
+                "state": self._state,
+                "mode": self.cfg["mode"],
+                "model": self.cfg["model"],
+                "device": self.cfg["device"],
+                "input_rate_hz": self._image_rate.rate(),
+                "output_rate_hz": self._output_rate.rate(),
+                "latency_s": self._latency_s,
+                "processing_s": self._processing_s,
+                "frames_processed": self._frames_processed,
+                "frames_dropped_stale": self._slot.dropped,
+                "messages_dropped_sync": sync.total_dropped(),
+                "sets_matched": sync.matched,
+                "objects": self._n_objects,
+                "problems": sum(self._problems.values()),
+                "last_error": self._last_error,
+            }
+            values.update({f"messages_received_{s}": n for s, n in sorted(sync.received.items())})
+            values.update({f"dropped_sync_{r}": n for r, n in sorted(sync.reasons.items())})
+            values.update({f"problems_{k}": n for k, n in sorted(self._problems.items())})
+        if self._state == "failed":
+            level, message = "error", f"estimator not available: {self._last_error}"
+        elif self._state != "ready":
+            level, message = "warn", f"estimator {self._state}"
+        elif recent_error:
+            level, message = "warn", self._last_error
+        elif values["input_rate_hz"] > 0 and values["output_rate_hz"] == 0:
+            level, message = "warn", ("images arrive but no frame was processed lately: the stamps of image, "
+                                      "camera_info and detections must agree within sync_tolerance_s")
+        else:
+            level, message = "ok", f"{values['output_rate_hz']:.1f} Hz, {self._n_objects} objects"
+        return {"name": f"{self.get_name()}: pose estimation", "hardware_id": str(self.cfg["device"]),
+                "level": level, "message": message, "values": values}
+
+    def _publish_diagnostics(self) -> None:
+        try:
+            self._pub_diag.publish(make_diagnostic_array([self.diagnostics_status()], self.get_clock().now().to_msg()))
+        except Exception as e:
+            if not self._stop.is_set():
+                self._problem("diagnostics", f"{type(e).__name__}: {e}")
+
+    # ----------------------------------------------------------------- shutdown
+    def stop(self, timeout_s: float = SHUTDOWN_JOIN_S) -> bool:
+        """Ask the worker to stop and wait up to `timeout_s`; True if it ended (a frame in progress may not)."""
+        self._stop.set()
+        self._slot.close()
+        self._worker.join(timeout_s)
+        return not self._worker.is_alive()
+
+
+def run(args: list[str] | None = None) -> int:
+    """Create the node and spin until SIGINT/SIGTERM; returns the exit code (0, or 2 for bad parameters)."""
+    # rclpy's own handler wakes the executor and shuts the context down, then calls the handler installed
+    # before it: for SIGTERM that would be the default one (kill the process at once), so install a no-op
+    # first and let spin() end with ExternalShutdownException.
+    signal.signal(signal.SIGTERM, lambda signum, frame: None)
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        node = PoseNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ConfigError as e:
+        rclpy.logging.get_logger(NODE_NAME).fatal(f"invalid parameters: {e}")
+        code = 2
+    finally:
+        if node is not None:
+            if not node.stop():
+                node.get_logger().warning("the worker is still inside an estimator call: not waiting for it")
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+def main(args: list[str] | None = None) -> None:
+    """Console entry point: `run`, then leave without the interpreter's finalisation, which takes about 1 s
+    once torch is loaded and would wait on nothing useful (a worker still inside an estimator call is
+    abandoned): SIGINT/SIGTERM end the process within 2 s."""
+    code = run(args)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
+if __name__ == "__main__":
+    main()

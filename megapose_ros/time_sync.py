@@ -1,0 +1,129 @@
+"""Approximate-time synchronisation of 2-4 message streams by header stamp (pure Python, thread safe).
+
+The first stream is the pivot (the image): a set is complete when every other stream has a message whose
+stamp is within `tolerance_s` of a pivot message; the nearest one is taken. After each push the newest
+complete set, if any, is returned, and everything it supersedes is dropped and counted: older pivot
+messages, and the messages of each stream up to the one used. Messages that arrive after a newer set was
+emitted are dropped as late. Queues hold at most `queue_size` messages per stream (the oldest go first).
+
+For unambiguous matching keep `tolerance_s` below half the period of the fastest stream.
+"""
+from __future__ import annotations
+
+import bisect
+import threading
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+NS_PER_S = 1_000_000_000
+
+
+def stamp_ns(msg: Any) -> int:
+    """msg.header.stamp (builtin_interfaces/Time: sec, nanosec) -> integer nanoseconds."""
+    s = msg.header.stamp
+    return int(s.sec) * NS_PER_S + int(s.nanosec)
+
+
+@dataclass
+class SyncStats:
+    """Counters since creation. dropped: stream -> messages dropped; reasons: reason -> messages dropped
+    ("superseded", "late", "overflow", "duplicate")."""
+    received: Counter = field(default_factory=Counter)
+    matched: int = 0
+    dropped: Counter = field(default_factory=Counter)
+    reasons: Counter = field(default_factory=Counter)
+
+    def total_dropped(self) -> int:
+        return sum(self.dropped.values())
+
+
+class ApproximateTimeSync:
+    """Matches messages of `streams` (names; the first is the pivot) by stamp. See the module docstring."""
+
+    def __init__(self, streams: Sequence[str], tolerance_s: float, queue_size: int = 10,
+                 stamp_of: Callable[[Any], int] = stamp_ns):
+        streams = list(streams)
+        if not 2 <= len(streams) <= 4 or len(set(streams)) != len(streams):
+            raise ValueError(f"need 2-4 distinct stream names, got {streams}")
+        if not tolerance_s >= 0:
+            raise ValueError(f"tolerance_s must be >= 0, got {tolerance_s}")
+        if queue_size < 1:
+            raise ValueError(f"queue_size must be >= 1, got {queue_size}")
+        self.streams = streams
+        self.tolerance_ns = int(round(tolerance_s * NS_PER_S))
+        self.queue_size = int(queue_size)
+        self._stamp_of = stamp_of
+        self._queues: dict[str, list[tuple[int, Any]]] = {s: [] for s in streams}  # sorted by stamp
+        self._consumed: dict[str, int] = {}  # stream -> stamp of the newest message used or superseded
+        self._lock = threading.Lock()
+        self.stats = SyncStats()
+
+    def _drop(self, stream: str, n: int, reason: str) -> None:
+        if n:
+            self.stats.dropped[stream] += n
+            self.stats.reasons[reason] += n
+
+    def pending(self) -> dict[str, int]:
+        """stream -> number of queued messages."""
+        with self._lock:
+            return {s: len(q) for s, q in self._queues.items()}
+
+    def clear(self) -> None:
+        """Forget every queued message (counted as superseded) and the late-message horizon."""
+        with self._lock:
+            for s, q in self._queues.items():
+                self._drop(s, len(q), "superseded")
+                q.clear()
+            self._consumed.clear()
+
+    def push(self, stream: str, msg: Any) -> dict[str, Any] | None:
+        """Add one message; returns the newest complete set {stream: msg} it makes possible, else None."""
+        if stream not in self._queues:
+            raise KeyError(f"unknown stream {stream!r} (streams: {self.streams})")
+        t = self._stamp_of(msg)
+        with self._lock:
+            self.stats.received[stream] += 1
+            if t <= self._consumed.get(stream, -1):
+                self._drop(stream, 1, "late")
+                return None
+            q = self._queues[stream]
+            i = bisect.bisect_left(q, t, key=lambda e: e[0])
+            if i < len(q) and q[i][0] == t:
+                q[i] = (t, msg)
+                self._drop(stream, 1, "duplicate")
+            else:
+                q.insert(i, (t, msg))
+            if len(q) > self.queue_size:
+                del q[0]
+                self._drop(stream, 1, "overflow")
+            return self._match()
+
+    def _nearest(self, stream: str, t: int) -> int | None:
+        """Index of the message of `stream` nearest to stamp t if within tolerance, else None."""
+        q = self._queues[stream]
+        i = bisect.bisect_left(q, t, key=lambda e: e[0])
+        best = min((j for j in (i - 1, i) if 0 <= j < len(q)), key=lambda j: abs(q[j][0] - t), default=None)
+        if best is None or abs(q[best][0] - t) > self.tolerance_ns:
+            return None
+        return best
+
+    def _match(self) -> dict[str, Any] | None:
+        pivot, others = self.streams[0], self.streams[1:]
+        pq = self._queues[pivot]
+        for k in range(len(pq) - 1, -1, -1):
+            t = pq[k][0]
+            found = {s: self._nearest(s, t) for s in others}
+            if any(j is None for j in found.values()):
+                continue
+            found[pivot] = k
+            out = {}
+            for s, j in found.items():
+                q = self._queues[s]
+                out[s] = q[j][1]
+                self._consumed[s] = q[j][0]
+                self._drop(s, j, "superseded")
+                del q[: j + 1]
+            self.stats.matched += 1
+            return out
+        return None

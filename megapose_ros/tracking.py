@@ -1,0 +1,264 @@
+"""Which objects get a full estimate and which are tracked from their previous pose (pure Python, no ROS).
+
+Per frame, given the 2D detections (label, box, score):
+- mode "estimate": every detection gets a full estimate (coarse + refiner); track ids are kept across frames
+  by associating each detection with the previous objects of its label.
+- mode "track": every live track is refined from its previous pose (`estimator.track`), then
+  * a track with a detection of its label (associated by IoU with the box its previous pose projects to)
+    is re-initialised from that detection (full estimate) when its new score < score_threshold or when the
+    box of its new pose and the detection box disagree (IoU < reinit_iou_threshold);
+  * a track without a detection is kept on its tracked pose, and dropped when its score < score_threshold
+    or after lost_after_frames frames in a row without a detection;
+  * a detection that no track claims starts a new track (full estimate).
+  `reset()` forgets every track: the next frame starts again from the detections.
+
+The estimator is any object with `labels`, `mesh_extents(label)`, `estimate(rgb, K, detections, depth,
+n_refiner_iterations)` and `track(rgb, K, previous, depth, n_refiner_iterations)`, each returning one result
+per input, in order, with .TCO, .score, .error and (track) .box, the image box of the refined pose (see
+megapose_core.inference.estimator). Without that box, the box of the object's extents, taken as centred
+on the object origin, is projected instead.
+"""
+from __future__ import annotations
+
+import time
+from collections import Counter
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable, NamedTuple, Sequence
+
+import numpy as np
+
+Box = tuple[float, float, float, float]  # x1, y1, x2, y2 in pixels
+MODES = ("estimate", "track")
+
+
+class _Detection(NamedTuple):
+    label: str
+    box: Box
+    score: float | None
+
+
+@dataclass
+class Track:
+    """An object followed across frames. TCO: [4, 4] camera <- object, metres."""
+    track_id: int
+    label: str
+    TCO: np.ndarray
+    score: float
+    det_box: Box | None = None
+    pose_box: Box | None = None  # box of the pose in the last image (the estimator's, or projected extents)
+    frames_without_detection: int = 0
+    source: str = "estimate"  # how the current pose was obtained: "estimate" | "track"
+
+
+@dataclass
+class FrameOutput:
+    """Result of one frame: the objects to publish, the problems met (one line each), event counts
+    (new, tracked, reinit_low_score, reinit_iou, reinit_error, lost_no_detection, lost_low_score,
+    lost_error, estimate_failed) and wall times in seconds (estimate_s, track_s)."""
+    objects: list[Track]
+    problems: list[str] = field(default_factory=list)
+    events: Counter = field(default_factory=Counter)
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def box_iou(a: Box | None, b: Box | None) -> float:
+    """Intersection over union of two (x1, y1, x2, y2) boxes; 0.0 if either is None or empty."""
+    if a is None or b is None:
+        return 0.0
+    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = iw * ih
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def projected_box(K: np.ndarray, TCO: np.ndarray, extents: np.ndarray) -> Box | None:
+    """Pixel box (x1, y1, x2, y2) enclosing the projection of the object's box (extents [3] metres, centred
+    on the object origin) seen with intrinsics K [3, 3] from pose TCO [4, 4]; None if a corner is not in
+    front of the camera (z <= 1 mm)."""
+    half = np.asarray(extents, dtype=np.float64).reshape(3) / 2
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
+    pts = (signs * half) @ TCO[:3, :3].T + TCO[:3, 3]
+    if np.any(pts[:, 2] <= 1e-3):
+        return None
+    uv = pts @ np.asarray(K, dtype=np.float64).T
+    uv = uv[:, :2] / uv[:, 2:]
+    x1, y1 = uv.min(axis=0)
+    x2, y2 = uv.max(axis=0)
+    return float(x1), float(y1), float(x2), float(y2)
+
+
+def _center_distance(a: Box, b: Box) -> float:
+    return float(np.hypot((a[0] + a[2] - b[0] - b[2]) / 2, (a[1] + a[3] - b[1] - b[3]) / 2))
+
+
+def associate(track_boxes: Sequence[tuple[str, Box | None]], detections: Sequence[Any]
+              ) -> tuple[dict[int, int], list[int]]:
+    """Greedy one-to-one association of tracks to detections of the same label.
+
+    Pairs are taken by decreasing IoU, then increasing centre distance (so a single track and a single
+    detection of a label always pair, even without overlap). A track without a box pairs last.
+
+    Args:
+        track_boxes: per track, (label, reference box or None).
+        detections: objects with .label and .box.
+
+    Returns:
+        ({track index: detection index}, indices of the detections left unpaired).
+    """
+    cands = []
+    for ti, (label, tbox) in enumerate(track_boxes):
+        for di, det in enumerate(detections):
+            if det.label != label:
+                continue
+            if tbox is None:
+                cands.append((1, 0.0, 0.0, ti, di))
+            else:
+                cands.append((0, -box_iou(tbox, det.box), _center_distance(tbox, det.box), ti, di))
+    cands.sort()
+    pairs: dict[int, int] = {}
+    used: set[int] = set()
+    for *_, ti, di in cands:
+        if ti not in pairs and di not in used:
+            pairs[ti] = di
+            used.add(di)
+    return pairs, [di for di in range(len(detections)) if di not in used]
+
+
+class PoseTracker:
+    """The per-frame state machine of the module docstring around one estimator."""
+
+    def __init__(self, estimator: Any, mode: str = "track", score_threshold: float = 0.3,
+                 lost_after_frames: int = 10, reinit_iou_threshold: float = 0.3, n_refiner_iterations: int = 5,
+                 track_refiner_iterations: int = 1,
+                 make_detection: Callable[[str, Box, float | None], Any] = _Detection):
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if lost_after_frames < 1:
+            raise ValueError(f"lost_after_frames must be >= 1, got {lost_after_frames}")
+        self.estimator = estimator
+        self.mode = mode
+        self.score_threshold = float(score_threshold)
+        self.lost_after_frames = int(lost_after_frames)
+        self.reinit_iou_threshold = float(reinit_iou_threshold)
+        self.n_refiner_iterations = int(n_refiner_iterations)
+        self.track_refiner_iterations = int(track_refiner_iterations)
+        self.make_detection = make_detection
+        self.tracks: list[Track] = []
+        self._next_id = 1
+        self._extents: dict[str, np.ndarray] = {}
+
+    def reset(self) -> None:
+        """Forget every track (ids keep increasing, so old ids are never reused)."""
+        self.tracks = []
+
+    def extents(self, label: str) -> np.ndarray:
+        """Mesh extents [3] metres of `label` (cached)."""
+        if label not in self._extents:
+            self._extents[label] = np.asarray(self.estimator.mesh_extents(label), dtype=np.float64).reshape(3)
+        return self._extents[label]
+
+    def _pose_box(self, K: np.ndarray, label: str, TCO: np.ndarray, result: Any = None) -> Box | None:
+        box = getattr(result, "box", None)
+        return tuple(box) if box is not None else projected_box(K, TCO, self.extents(label))
+
+    def _new_id(self) -> int:
+        self._next_id += 1
+        return self._next_id - 1
+
+    @staticmethod
+    def _checked(results: Sequence[Any], n: int, what: str) -> list[Any]:
+        results = list(results)
+        if len(results) != n:
+            raise RuntimeError(f"estimator.{what} returned {len(results)} results for {n} inputs")
+        return results
+
+    def step(self, rgb: np.ndarray, K: np.ndarray, detections: Sequence[Any], depth: np.ndarray | None = None
+             ) -> FrameOutput:
+        """One frame. rgb [H, W, 3] uint8, K [3, 3], detections with .label/.box/.score (pixels), depth
+        [H, W] float32 metres or None. Returns the objects after this frame (also kept in self.tracks).
+
+        Detections of labels the estimator does not know are skipped and reported in `problems`.
+        Estimator exceptions propagate (the tracks are then left as they were before the frame).
+        """
+        out = FrameOutput(objects=[])
+        known = set(self.estimator.labels)
+        dets = []
+        for d in detections:
+            if d.label in known:
+                dets.append(d)
+            else:
+                out.problems.append(f"unknown label {d.label!r}: no mesh for it")
+        pairs, unpaired = associate([(t.label, t.pose_box or t.det_box) for t in self.tracks], dets)
+        kept: list[Track] = []
+        to_estimate: list[tuple[Track | None, Any]] = []  # (track to re-initialise or None for a new one, det)
+
+        if self.mode == "estimate":
+            for ti, di in pairs.items():
+                to_estimate.append((self.tracks[ti], dets[di]))
+            out.events["lost_no_detection"] += len(self.tracks) - len(pairs)
+        elif self.tracks:
+            t0 = time.perf_counter()
+            results = self._checked(self.estimator.track(
+                rgb, K, [(t.label, t.TCO) for t in self.tracks], depth=depth,
+                n_refiner_iterations=self.track_refiner_iterations), len(self.tracks), "track")
+            out.timings["track_s"] = time.perf_counter() - t0
+            for ti, (track, res) in enumerate(zip(self.tracks, results)):
+                det = dets[pairs[ti]] if ti in pairs else None
+                if res.error is not None:
+                    out.problems.append(f"track {track.track_id} ({track.label}): tracking failed: {res.error}")
+                    if det is not None:
+                        out.events["reinit_error"] += 1
+                        to_estimate.append((track, det))
+                    else:
+                        out.events["lost_error"] += 1
+                    continue
+                score = float(res.score)
+                TCO = np.asarray(res.TCO, dtype=np.float64)
+                box = self._pose_box(K, track.label, TCO, res)
+                if det is not None:
+                    if score < self.score_threshold:
+                        out.events["reinit_low_score"] += 1
+                        to_estimate.append((track, det))
+                        continue
+                    if box_iou(box, det.box) < self.reinit_iou_threshold:
+                        out.events["reinit_iou"] += 1
+                        to_estimate.append((track, det))
+                        continue
+                    missed, det_box = 0, tuple(det.box)
+                else:
+                    missed, det_box = track.frames_without_detection + 1, track.det_box
+                    if score < self.score_threshold:
+                        out.events["lost_low_score"] += 1
+                        continue
+                    if missed >= self.lost_after_frames:
+                        out.events["lost_no_detection"] += 1
+                        continue
+                kept.append(replace(track, TCO=TCO, score=score, det_box=det_box, pose_box=box,
+                                    frames_without_detection=missed, source="track"))
+                out.events["tracked"] += 1
+        to_estimate += [(None, dets[di]) for di in unpaired]
+
+        if to_estimate:
+            t0 = time.perf_counter()
+            results = self._checked(self.estimator.estimate(
+                rgb, K, [self.make_detection(d.label, tuple(d.box), d.score) for _, d in to_estimate],
+                depth=depth, n_refiner_iterations=self.n_refiner_iterations), len(to_estimate), "estimate")
+            out.timings["estimate_s"] = time.perf_counter() - t0
+            for (track, det), res in zip(to_estimate, results):
+                if res.error is not None:
+                    who = f"track {track.track_id}" if track is not None else "new object"
+                    out.problems.append(f"{who} ({det.label}): estimate failed: {res.error}")
+                    out.events["estimate_failed"] += 1
+                    continue
+                if track is None:
+                    track = Track(self._new_id(), det.label, np.eye(4), 0.0)
+                    out.events["new"] += 1
+                TCO = np.asarray(res.TCO, dtype=np.float64)
+                kept.append(replace(track, TCO=TCO, score=float(res.score), det_box=tuple(det.box),
+                                    pose_box=projected_box(K, TCO, self.extents(det.label)),
+                                    frames_without_detection=0, source="estimate"))
+
+        self.tracks = sorted(kept, key=lambda t: t.track_id)
+        out.objects = list(self.tracks)
+        return out

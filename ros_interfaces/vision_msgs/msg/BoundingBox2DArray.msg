@@ -1,0 +1,3 @@
+# A list of 2D boxes sharing one header.
+std_msgs/Header header
+BoundingBox2D[] boxes
