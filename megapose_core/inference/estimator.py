@@ -121,7 +121,8 @@ class PoseEstimator:
     def create(cls, meshes_dir: str | Path, mesh_units: str = "mm", model: str = "default",
                models_dir: str | Path | None = None, device: str = "cpu", use_depth: bool = False,
                labels: Sequence[str] | None = None, dtype: str = "auto", num_threads: int | None = None,
-               compile: bool = False, **settings) -> "PoseEstimator":
+               compile: bool = False, coarse_run_dir: str | Path | None = None,
+               refiner_run_dir: str | Path | None = None, **settings) -> "PoseEstimator":
         """Estimator from a meshes folder and a model name.
 
         Args:
@@ -132,6 +133,8 @@ class PoseEstimator:
             use_depth: run ICP on depth when the model asks for it (named ``-icp``) — depth must then be given.
             dtype: "fp32", "bf16" (autocast) or "auto" (bf16 on CPUs with native bf16, fp32 elsewhere).
             num_threads: torch intra-op threads (default: all cores).
+            coarse_run_dir, refiner_run_dir: training run folders (official format, e.g. written by
+                ``megapose-train``); when both are given they are used instead of ``model``.
             compile: wrap the backbones in ``torch.compile`` (faster steady state; the first calls of
                 each batch size compile, which takes a minute on CPU).
             settings: overrides of :class:`InferenceSettings` fields.
@@ -141,7 +144,13 @@ class PoseEstimator:
         configure_runtime(num_threads)
         mesh_db = MeshDatabase.from_folder(meshes_dir, units=mesh_units, labels=labels)
         base = InferenceSettings()
-        if model == "random":
+        if coarse_run_dir or refiner_run_dir:
+            if not (coarse_run_dir and refiner_run_dir):
+                raise ValueError("give both coarse_run_dir and refiner_run_dir")
+            from ..models import load_pose_model
+            coarse, refiner = load_pose_model(coarse_run_dir, device=device), load_pose_model(refiner_run_dir, device=device)
+            model = f"{Path(coarse_run_dir).name}+{Path(refiner_run_dir).name}"
+        elif model == "random":
             coarse, refiner = random_pose_model("coarse", seed=0), random_pose_model("refiner", seed=1)
         elif model == "default":
             from ..models.embedded import load_default_model
