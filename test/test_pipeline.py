@@ -137,8 +137,8 @@ def test_multi_hypothesis_keeps_the_best_rescored(scene, renderer):
 def test_fp32_and_bf16_agree(scene, renderer):
     """The CPU bf16 fast path changes network outputs only by bf16 rounding, and poses accordingly."""
     rgb, K, dets, db = scene
-    coarse = random_pose_model("coarse", seed=5)
-    refiner = random_pose_model("refiner", seed=6)
+    coarse = random_pose_model("coarse", seed=5, backbone_str="vanilla_resnet18")
+    refiner = random_pose_model("refiner", seed=6, backbone_str="vanilla_resnet18")
     with torch.no_grad():
         refiner.pose_fc.weight.mul_(5)   # a refiner whose updates depend on the input
     est = PoseEstimator(db, coarse, refiner, InferenceSettings(so3_grid_size=72, refiner_chunk=8), renderer=renderer)
