@@ -6,7 +6,7 @@ Sub-commands:
   ADD, ADD-S at 0.1 d, Proj2D at 5 px, 5 deg 5 cm; table per object + overall, optional JSON line,
   ``scores.json`` and recall-vs-threshold PNGs in ``--out``.
 
-(``run`` — running the estimator over a dataset to produce the CSV — is a separate, later command.)
+``run`` runs the estimator over images of a BOP scene, writes the CSV and overlays, and scores them.
 
 JSON keys (last stdout line with ``--json``): ``ar``, ``ar_definition``, ``ar_vsd``, ``n_targets_vsd``,
 ``ar_mssd``, ``ar_mspd``, ``add_s_0.1d`` (ADD(-S): ADD-S for objects with symmetries in models_info,
@@ -152,9 +152,156 @@ def _json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+def _add_run_args(p: argparse.ArgumentParser):
+    p.add_argument("--bop-dir", required=True, type=Path, help="BOP dataset folder (models/, models_eval/, <split>/)")
+    p.add_argument("--scene", type=int, required=True, help="scene id")
+    p.add_argument("--images", default=None, help="comma-separated image ids (default: every target image with an RGB file)")
+    p.add_argument("--detections", default="gt",
+                   help="'gt' (boxes from scene_gt_info) or a BOP/CNOS detections JSON "
+                        "([{scene_id, image_id, category_id, bbox [x, y, w, h], score}])")
+    p.add_argument("--gt-box", default="visib", choices=["visib", "obj"],
+                   help="with --detections gt: the modal (visible, what detectors give) or the amodal box")
+    p.add_argument("--out", type=Path, required=True, help="folder for results.csv, overlays/ and the scores")
+    p.add_argument("--model", default="default", help="'default' (embedded), 'random', or an official name")
+    p.add_argument("--models-dir", default=None, help="folder of the official run folders")
+    p.add_argument("--coarse-run-dir", default=None)
+    p.add_argument("--refiner-run-dir", default=None)
+    p.add_argument("--meshes", type=Path, default=None, help="mesh folder (default: <bop-dir>/models, mm)")
+    p.add_argument("--depth", action="store_true", help="give depth to the estimator where the image has it")
+    p.add_argument("--so3-grid-size", type=int, default=None)
+    p.add_argument("--n-refiner-iterations", type=int, default=None)
+    p.add_argument("--n-pose-hypotheses", type=int, default=None)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--dtype", default="auto", choices=["auto", "fp32", "bf16"])
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--split", default="test")
+    p.add_argument("--targets", default="test_targets_bop19.json")
+    p.add_argument("--no-overlays", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the summary (+ s_per_image) as JSON on the last line")
+
+
+def _gt_boxes(scene_dir: Path) -> tuple[dict, dict]:
+    """scene_gt.json and scene_gt_info.json of a scene (the boxes of GT detections)."""
+    return (json.loads((scene_dir / "scene_gt.json").read_text()),
+            json.loads((scene_dir / "scene_gt_info.json").read_text()))
+
+
+def _image_detections(gt_files, scene_id: int, im_id: int, source, gt_box: str, target_objs: set[int]):
+    """[(obj_id, (x1, y1, x2, y2), score)] for one image."""
+    if source == "gt":
+        gt_all, info_all = gt_files
+        dets = []
+        for g, i in zip(gt_all.get(str(im_id), []), info_all.get(str(im_id), [])):
+            if g["obj_id"] not in target_objs:
+                continue
+            x, y, w, h = i["bbox_visib" if gt_box == "visib" else "bbox_obj"]
+            if w <= 0 or h <= 0:
+                continue   # not visible at all
+            dets.append((int(g["obj_id"]), (float(x), float(y), float(x + w), float(y + h)), None))
+        return dets
+    return [(int(d["category_id"]), (d["bbox"][0], d["bbox"][1], d["bbox"][0] + d["bbox"][2], d["bbox"][1] + d["bbox"][3]),
+             float(d.get("score", 1.0))) for d in source.get((scene_id, im_id), []) if int(d["category_id"]) in target_objs]
+
+
+def cmd_run(args) -> int:
+    import cv2
+    import numpy as np
+
+    from megapose_core.evaluation import BopDataError, BopDataset, EvalConfig, evaluate_bop19
+    from megapose_core.evaluation.bop_io import Bop19Results, write_bop19_csv
+    from megapose_core.inference.estimator import Detection, PoseEstimator
+    from megapose_core.visualization import pose_overlay_panel
+
+    dataset = BopDataset(args.bop_dir, split=args.split, targets_filename=args.targets)
+    scene_dir = dataset.scene_dir(args.scene)
+    rgb_dir = scene_dir / "rgb"
+    target_images = sorted({t.im_id for t in dataset.targets if t.scene_id == args.scene})
+    if args.images:
+        try:
+            images = [int(v) for v in args.images.split(",") if v.strip()]
+        except ValueError:
+            raise BopDataError(f"--images must be comma-separated integers, got {args.images!r}") from None
+    else:
+        images = [i for i in target_images if any((rgb_dir / f"{i:06d}{e}").is_file() for e in (".png", ".jpg"))]
+    missing = [i for i in images if not any((rgb_dir / f"{i:06d}{e}").is_file() for e in (".png", ".jpg"))]
+    if missing:
+        raise BopDataError(f"no RGB file in {rgb_dir} for image(s) {missing[:10]}")
+    if not images:
+        raise BopDataError(f"no image to run in {rgb_dir}")
+    source = "gt"
+    if args.detections != "gt":
+        path = Path(args.detections)
+        if not path.is_file():
+            raise BopDataError(f"detections file not found: {path}")
+        by_image: dict = {}
+        for d in json.loads(path.read_text()):
+            by_image.setdefault((int(d["scene_id"]), int(d["image_id"])), []).append(d)
+        source = by_image
+
+    settings = {k: v for k, v in dict(so3_grid_size=args.so3_grid_size, n_refiner_iterations=args.n_refiner_iterations,
+                                      n_pose_hypotheses=args.n_pose_hypotheses).items() if v is not None}
+    meshes = args.meshes or (dataset.root / "models")
+    estimator = PoseEstimator.create(meshes, mesh_units="mm", model=args.model, models_dir=args.models_dir,
+                                     device=args.device, use_depth=args.depth, dtype=args.dtype,
+                                     num_threads=args.threads, coarse_run_dir=args.coarse_run_dir,
+                                     refiner_run_dir=args.refiner_run_dir, **settings)
+    out = args.out
+    (out / "overlays").mkdir(parents=True, exist_ok=True)
+    rows, skipped, times = [], [], []
+    targets_by_image: dict = {}
+    for t in dataset.targets:
+        targets_by_image.setdefault((t.scene_id, t.im_id), set()).add(t.obj_id)
+    gt_files = _gt_boxes(scene_dir)
+    from tqdm import tqdm
+    for im_id in tqdm(images, desc="images", file=sys.stderr, disable=not sys.stderr.isatty()):
+        path = next(rgb_dir / f"{im_id:06d}{e}" for e in (".png", ".jpg") if (rgb_dir / f"{im_id:06d}{e}").is_file())
+        rgb = cv2.imread(str(path))[:, :, ::-1].copy()
+        K = dataset.scene(args.scene).K[im_id]
+        depth = None
+        if args.depth and dataset.depth_path(args.scene, im_id) is not None:
+            depth = dataset.load_depth_mm(args.scene, im_id).astype(np.float32) / 1000.0
+        dets = _image_detections(gt_files, args.scene, im_id, source, args.gt_box,
+                                 targets_by_image.get((args.scene, im_id), set()))
+        t0 = time.perf_counter()
+        results = estimator.estimate(rgb, K, [Detection(f"obj_{o:06d}", box, sc) for o, box, sc in dets], depth=depth)
+        elapsed = time.perf_counter() - t0
+        times.append(elapsed)
+        good = []
+        for (obj_id, box, det_score), r in zip(dets, results):
+            if not r.ok:
+                skipped.append({"im_id": im_id, "obj_id": obj_id, "reason": r.error})
+                continue
+            score = r.score if det_score is None else r.score * det_score
+            rows.append(dict(scene_id=args.scene, im_id=im_id, obj_id=obj_id, score=score, R=r.TCO[:3, :3],
+                             t=r.TCO[:3, 3] * 1000.0, time=elapsed))
+            good.append(r)
+        if good and not args.no_overlays:
+            panel = pose_overlay_panel(rgb, estimator.renderer, [r.label for r in good], np.stack([r.TCO for r in good]),
+                                       K, [r.box for r in good], [f"{r.label} {r.score:.2f}" for r in good])
+            cv2.imwrite(str(out / "overlays" / f"{args.scene:06d}_{im_id:06d}.png"), panel[::2, ::2, ::-1])
+    results_csv = write_bop19_csv(out / "results.csv", Bop19Results.from_rows(rows))
+    ran = {(args.scene, i) for i in images}
+    dataset.targets = [t for t in dataset.targets if (t.scene_id, t.im_id) in ran]
+    report = evaluate_bop19(dataset, Bop19Results.from_rows(rows), EvalConfig(), renderer="auto")
+    full = report.to_dict()
+    full.update(results_file=str(results_csv), s_per_image=float(np.mean(times)), skipped_detections=skipped,
+                model=estimator.model_name, images=images)
+    (out / "scores.json").write_text(json.dumps(full, indent=1, default=_json_default))
+    print(format_table(report))
+    print(f"{len(images)} images, {len(rows)} estimates ({len(skipped)} detections skipped), "
+          f"{np.mean(times):.2f} s per image; results: {results_csv}")
+    if args.json:
+        summary = report.summary()
+        summary.update(s_per_image=round(float(np.mean(times)), 3), n_images=len(images), model=estimator.model_name,
+                       n_skipped_detections=len(skipped), out_dir=str(out))
+        print(json.dumps(summary, sort_keys=True, default=_json_default))
+    return 0
+
+
 COMMANDS = {
     "score": (_add_score_args, cmd_score, "score a BOP19 results CSV (BOP19 AR + ADD(-S), Proj2D, 5deg5cm)"),
-    # "run": added by the issue that runs the estimator over a BOP dataset.
+    "run": (_add_run_args, cmd_run, "run the pose estimator on BOP images (GT boxes or a detections file), "
+                                    "write the results CSV and overlays, and score them"),
 }
 
 
