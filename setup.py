@@ -33,6 +33,7 @@ setup(
             "megapose-eval = megapose_core.cli.evaluate:main",
             "megapose-infer = megapose_core.cli.infer:main",
             "megapose-train = megapose_core.cli.train:main",
+            "megapose-demo = megapose_core.cli.demo:main",
         ],
     },
 )

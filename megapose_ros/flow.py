@@ -8,24 +8,29 @@ from typing import Any, Callable, Hashable
 
 
 class LatestSlot:
-    """A one-item mailbox between the callbacks and the worker: a new item replaces an unread one.
+    """A one-item mailbox between the callbacks and the worker: a new item replaces an unread one, unless the
+    unread one has a higher `priority` (then the new item is the one dropped).
 
-    `dropped` counts the items replaced before the worker took them (stale frames).
+    `dropped` counts the items dropped before the worker took them (stale frames), either way.
     """
 
     def __init__(self):
         self._cond = threading.Condition()
         self._item: Any = None
+        self._priority = 0
         self._full = False
         self._closed = False
         self.dropped = 0
 
-    def put(self, item: Any) -> bool:
-        """Store `item`; returns True when it replaced an unread item."""
+    def put(self, item: Any, priority: int = 0) -> bool:
+        """Store `item` unless an unread item of higher `priority` waits; True when an item was dropped."""
         with self._cond:
+            if self._full and priority < self._priority:
+                self.dropped += 1
+                return True
             replaced = self._full
             self.dropped += int(replaced)
-            self._item, self._full = item, True
+            self._item, self._priority, self._full = item, priority, True
             self._cond.notify()
             return replaced
 

@@ -11,6 +11,11 @@ and counted) and publishes, each with the header of the input image:
 and /diagnostics (diagnostic_msgs/DiagnosticArray) every second. Service ~/reset (std_srvs/Trigger)
 forgets the tracks. Bad input never stops the node: the frame is skipped, a throttled warning names the
 problem and the diagnostics count it.
+
+In mode track with track_without_detections (the default), detections are optional: a frame whose
+detections have not arrived detections_timeout_s (of stamp time) after it is processed without them, for
+the objects already tracked (refiner only), so a detector slower than the camera still gives a pose per
+frame. A frame with detections is never replaced by a newer one without while it waits for the worker.
 """
 from __future__ import annotations
 
@@ -21,6 +26,7 @@ import threading
 import time
 from collections import Counter
 from functools import partial
+from pathlib import Path
 from typing import Any
 
 import rclpy
@@ -49,6 +55,7 @@ from msg_adapters.markers import MeshResource, poses_to_marker_array
 from msg_adapters.poses import ObjectPose, pose_to_msg, poses_to_detection3d_array
 
 NODE_NAME = "megapose"
+SO3_GRID_SIZES = (72, 512, 576, 4608)  # megapose_core.hypotheses.SO3_GRID_SIZES (+ 512, an alias of 576)
 SHUTDOWN_JOIN_S = 1.0  # the worker gets this long to finish its frame; SIGINT/SIGTERM exit within 2 s
 
 # name -> (default, description). Types follow the defaults; `labels` is a string array.
@@ -58,18 +65,35 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "mode": ("estimate", "estimate: full estimate on every frame; track: refine each object from its previous "
              "pose, full estimate only for new or lost objects."),
     "device": ("cpu", "Torch device: cpu | cuda | cuda:N."),
-    "model": ("default", "Model: 'default' (the bundled one) or an official name such as megapose-1.0-RGB "
-              "(then its checkpoints are read from models_dir)."),
+    "model": ("default", "Model: 'default' (the bundled one), 'random' (smoke test: random weights) or an "
+              "official name such as megapose-1.0-RGB (then its checkpoints are read from models_dir)."),
+    "coarse_run_dir": ("", "Training run folder of the coarse network (official layout: config.yaml + "
+                       "checkpoint.pth.tar, e.g. written by megapose-train). Give both run folders or neither; "
+                       "together they replace `model`."),
+    "refiner_run_dir": ("", "Training run folder of the refiner network (see coarse_run_dir)."),
     "models_dir": ("", "Folder holding the official checkpoints (megapose-models/<run_id>/); empty = the "
                    "estimator's default."),
+    "so3_grid_size": (576, "Coarse rotation hypotheses per detection: 72, 576 or 4608 (fewer is faster)."),
+    "n_pose_hypotheses": (0, "Best coarse hypotheses refined per detection; 0 = the model's default (1, or 5 "
+                          "for the multi-hypothesis models)."),
+    "dtype": ("auto", "Network precision: auto (bf16 on CUDA and on CPUs with native bf16, else fp32) | fp32 | "
+              "bf16."),
     "n_refiner_iterations": (5, "Refiner iterations of a full estimate."),
     "track_refiner_iterations": (1, "Refiner iterations per frame for a tracked object (mode track)."),
     "score_threshold": (0.3, "Mode track: an object whose pose score falls below this is re-initialised from "
                         "its detection (or dropped when it has none)."),
     "lost_after_frames": (10, "Mode track: a tracked object is dropped after this many frames in a row "
-                          "without a detection of its label."),
+                          "whose detections have none of its label (frames without any detections message do "
+                          "not count)."),
     "reinit_iou_threshold": (0.3, "Mode track: re-initialise an object when the IoU between its detection box "
                              "and the box of its projected pose is below this."),
+    "track_without_detections": (True, "Mode track: a frame (image + camera_info) whose detections do not "
+                                 "arrive in time is still processed for the objects already tracked (refiner "
+                                 "only). False: every frame needs its detections."),
+    "detections_timeout_s": (0.1, "Mode track with track_without_detections: a frame is processed without "
+                             "detections once a message of any input stream stamped more than this (and more "
+                             "than sync_tolerance_s) after it has arrived. Keep it above the detector's "
+                             "latency: detections arriving later than that are dropped as late."),
     "use_depth": (False, "Also subscribe to depth (16UC1 mm or 32FC1 m) and give it to the estimator."),
     "labels": (Parameter.Type.STRING_ARRAY, "Only these labels are estimated (empty or unset = all)."),
     "sync_tolerance_s": (0.01, "Largest stamp difference (s) between the image and the other streams of a set."),
@@ -103,12 +127,21 @@ class PoseNode(Node):
         self._frames_processed = 0
         self._latency_s = self._processing_s = float("nan")
         self._n_objects = 0
+        self._stage = ""  # of the last processed frame: estimate | track | track+estimate | idle
+        self._last_frame_stamp_ns = -1
+        self._steps: Counter = Counter()  # estimate_steps, track_steps, frames_without_detections
+        self._events: Counter = Counter()  # PoseTracker events, summed over the frames
+        self._model_name = (f"{Path(self.cfg['coarse_run_dir']).name}+{Path(self.cfg['refiner_run_dir']).name}"
+                            if self.cfg["coarse_run_dir"] else self.cfg["model"])
         self._state = "starting"  # starting | loading | ready | failed
         self._throttle = KeyedThrottle(self.cfg["warn_throttle_s"])
 
         # Inputs: sync -> one-slot mailbox -> worker.
         streams = ["image", "camera_info", "detections"] + (["depth"] if self.cfg["use_depth"] else [])
-        self._sync = ApproximateTimeSync(streams, self.cfg["sync_tolerance_s"], self.cfg["sync_queue_size"])
+        self._detections_optional = self.cfg["mode"] == "track" and self.cfg["track_without_detections"]
+        self._sync = ApproximateTimeSync(streams, self.cfg["sync_tolerance_s"], self.cfg["sync_queue_size"],
+                                         optional=["detections"] if self._detections_optional else [],
+                                         optional_timeout_s=self.cfg["detections_timeout_s"])
         self._slot = LatestSlot()
         if self.cfg["reliable_qos"]:
             qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
@@ -137,8 +170,9 @@ class PoseNode(Node):
         self._worker = threading.Thread(target=self._worker_main, name="megapose_worker", daemon=True)
         self._worker.start()
         self.get_logger().info(
-            f"mode={self.cfg['mode']} model={self.cfg['model']} device={self.cfg['device']} inputs={streams} "
-            f"({'reliable' if self.cfg['reliable_qos'] else 'sensor-data'} QoS)")
+            f"mode={self.cfg['mode']} model={self._model_name} device={self.cfg['device']} inputs={streams} "
+            f"({'reliable' if self.cfg['reliable_qos'] else 'sensor-data'} QoS"
+            f"{', detections optional' if self._detections_optional else ''})")
 
     # ----------------------------------------------------------------- configuration
     def _read_config(self) -> dict[str, Any]:
@@ -149,18 +183,26 @@ class PoseNode(Node):
             except ParameterUninitializedException:  # declared by type only (labels) and not set
                 cfg[name] = None
         cfg["labels"] = [str(x) for x in (cfg["labels"] or []) if str(x)]
-        cfg["models_dir"] = cfg["models_dir"] or None
+        for name in ("models_dir", "coarse_run_dir", "refiner_run_dir"):
+            cfg[name] = cfg[name] or None
         checks = [
             (bool(cfg["meshes_dir"]), "meshes_dir is required"),
             (cfg["mesh_units"] in ("mm", "m"), f"mesh_units must be mm or m, got {cfg['mesh_units']!r}"),
             (cfg["mode"] in ("estimate", "track"), f"mode must be estimate or track, got {cfg['mode']!r}"),
             (cfg["device"] == "cpu" or str(cfg["device"]).startswith("cuda"),
              f"device must be cpu, cuda or cuda:N, got {cfg['device']!r}"),
+            (bool(cfg["coarse_run_dir"]) == bool(cfg["refiner_run_dir"]),
+             "give both coarse_run_dir and refiner_run_dir, or neither"),
+            (cfg["so3_grid_size"] in SO3_GRID_SIZES,
+             f"so3_grid_size must be one of {SO3_GRID_SIZES}, got {cfg['so3_grid_size']}"),
+            (cfg["n_pose_hypotheses"] >= 0, "n_pose_hypotheses must be >= 0 (0 = the model's default)"),
+            (cfg["dtype"] in ("auto", "fp32", "bf16"), f"dtype must be auto, fp32 or bf16, got {cfg['dtype']!r}"),
             (cfg["n_refiner_iterations"] >= 0, "n_refiner_iterations must be >= 0"),
             (cfg["track_refiner_iterations"] >= 0, "track_refiner_iterations must be >= 0"),
             (cfg["lost_after_frames"] >= 1, "lost_after_frames must be >= 1"),
             (0.0 <= cfg["reinit_iou_threshold"] <= 1.0, "reinit_iou_threshold must be in [0, 1]"),
             (cfg["sync_tolerance_s"] >= 0, "sync_tolerance_s must be >= 0"),
+            (cfg["detections_timeout_s"] >= 0, "detections_timeout_s must be >= 0"),
             (cfg["sync_queue_size"] >= 1, "sync_queue_size must be >= 1"),
             (cfg["num_threads"] >= 0, "num_threads must be >= 0"),
             (cfg["diagnostics_period_s"] > 0, "diagnostics_period_s must be > 0"),
@@ -190,7 +232,8 @@ class PoseNode(Node):
             self._problem("sync", f"{stream}: {type(e).__name__}: {e}")
             return
         if match is not None:
-            self._slot.put(match)
+            # A frame with detections is not replaced by a newer one without while it waits for the worker.
+            self._slot.put(match, priority=int("detections" in match))
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         self._reset_requested.set()
@@ -204,14 +247,27 @@ class PoseNode(Node):
         cfg = self.cfg
         # Lazy: heavy (torch, renderer), and the node module must import without it.
         from megapose_core.inference.estimator import Detection, PoseEstimator
+        from megapose_core.meshes import find_mesh_files
+        labels = None  # all the meshes of the folder
+        if cfg["labels"]:
+            available = find_mesh_files(cfg["meshes_dir"])
+            unknown = [l for l in cfg["labels"] if l not in available]
+            if unknown:
+                self._problem("config", f"labels {unknown} have no mesh in {cfg['meshes_dir']}")
+            labels = [l for l in cfg["labels"] if l in available]
+            if not labels:
+                raise ConfigError(f"none of the labels {cfg['labels']} has a mesh in {cfg['meshes_dir']}")
+        settings = {"so3_grid_size": cfg["so3_grid_size"]}
+        if cfg["n_pose_hypotheses"] > 0:
+            settings["n_pose_hypotheses"] = cfg["n_pose_hypotheses"]
         est = PoseEstimator.create(meshes_dir=cfg["meshes_dir"], mesh_units=cfg["mesh_units"], model=cfg["model"],
                                    models_dir=cfg["models_dir"], device=cfg["device"], use_depth=cfg["use_depth"],
-                                   num_threads=cfg["num_threads"] or None)
+                                   labels=labels, dtype=cfg["dtype"], num_threads=cfg["num_threads"] or None,
+                                   coarse_run_dir=cfg["coarse_run_dir"], refiner_run_dir=cfg["refiner_run_dir"],
+                                   **settings)
+        self._model_name = str(getattr(est, "model_name", cfg["model"]))
         if getattr(est, "requires_depth", False) and not cfg["use_depth"]:
-            raise ConfigError(f"model {cfg['model']!r} needs depth: set use_depth:=true")
-        unknown = [l for l in cfg["labels"] if l not in set(est.labels)]
-        if unknown:
-            self._problem("config", f"labels {unknown} have no mesh in {cfg['meshes_dir']}")
+            raise ConfigError(f"model {self._model_name!r} needs depth: set use_depth:=true")
         self._tracker = PoseTracker(
             est, mode=cfg["mode"], score_threshold=cfg["score_threshold"], lost_after_frames=cfg["lost_after_frames"],
             reinit_iou_threshold=cfg["reinit_iou_threshold"], n_refiner_iterations=cfg["n_refiner_iterations"],
@@ -254,7 +310,7 @@ class PoseNode(Node):
                 self._problem("internal", f"{type(e).__name__}: {e}")
 
     def _convert_inputs(self, frame: dict[str, Any]):
-        """Messages -> (rgb, K, boxes, depth) or None (the problem reported)."""
+        """Messages -> (rgb, K, boxes or None without detections, depth) or None (the problem reported)."""
         try:
             rgb = image_to_numpy(frame["image"])
         except ValueError as e:
@@ -280,6 +336,8 @@ class PoseNode(Node):
                                      f"depth is {depth.shape[1]}x{depth.shape[0]} but image is {w}x{h}")
             if not (depth > 0).any():
                 return self._problem("depth", "depth image has no valid (finite, > 0) pixel")
+        if "detections" not in frame:  # mode track: no detections in time, track the objects we have
+            return rgb, K, None, depth
         boxes, rejected = detections_to_boxes_checked(frame["detections"], (h, w))
         for reason in rejected:
             self._problem("detection", reason)
@@ -302,9 +360,16 @@ class PoseNode(Node):
         self._publish(frame["image"].header, out.objects, rgb, K)
         now = self.get_clock().now().nanoseconds
         stamp = frame["image"].header.stamp
+        tracked, estimated = "track_s" in out.timings, "estimate_s" in out.timings
         with self._lock:
             self._frames_processed += 1
             self._n_objects = len(out.objects)
+            self._stage = "+".join(n for n, on in (("track", tracked), ("estimate", estimated)) if on) or "idle"
+            self._last_frame_stamp_ns = stamp.sec * 1_000_000_000 + stamp.nanosec
+            self._steps["track_steps"] += int(tracked)
+            self._steps["estimate_steps"] += int(estimated)
+            self._steps["frames_without_detections"] += int(boxes is None)
+            self._events.update(out.events)
             self._processing_s = time.monotonic() - t0
             self._latency_s = (now - (stamp.sec * 1_000_000_000 + stamp.nanosec)) / 1e9
         self._output_rate.tick()
@@ -333,7 +398,7 @@ class PoseNode(Node):
             values = {
                 "state": self._state,
                 "mode": self.cfg["mode"],
-                "model": self.cfg["model"],
+                "model": self._model_name,
                 "device": self.cfg["device"],
                 "input_rate_hz": self._image_rate.rate(),
                 "output_rate_hz": self._output_rate.rate(),
@@ -344,12 +409,19 @@ class PoseNode(Node):
                 "messages_dropped_sync": sync.total_dropped(),
                 "sets_matched": sync.matched,
                 "objects": self._n_objects,
+                "last_stage": self._stage,
+                "last_frame_stamp_ns": self._last_frame_stamp_ns,
+                "estimate_steps": self._steps["estimate_steps"],
+                "track_steps": self._steps["track_steps"],
+                "frames_without_detections": self._steps["frames_without_detections"],
+                "sets_without_detections": sync.partial,
                 "problems": sum(self._problems.values()),
                 "last_error": self._last_error,
             }
             values.update({f"messages_received_{s}": n for s, n in sorted(sync.received.items())})
             values.update({f"dropped_sync_{r}": n for r, n in sorted(sync.reasons.items())})
             values.update({f"problems_{k}": n for k, n in sorted(self._problems.items())})
+            values.update({f"events_{k}": n for k, n in sorted(self._events.items())})
         if self._state == "failed":
             level, message = "error", f"estimator not available: {self._last_error}"
         elif self._state != "ready":

@@ -6,6 +6,12 @@ complete set, if any, is returned, and everything it supersedes is dropped and c
 messages, and the messages of each stream up to the one used. Messages that arrive after a newer set was
 emitted are dropped as late. Queues hold at most `queue_size` messages per stream (the oldest go first).
 
+Optional streams (e.g. the detections of a detector slower than the camera): a pivot message that has a
+match in every required stream but not in some optional one is emitted without it once "stream time" has
+moved on, i.e. once any stream has a message stamped more than max(optional_timeout_s, tolerance_s) after
+it. Time is that of the stamps, never the wall clock, so a replayed bag behaves like the live stream. The
+optional messages up to its stamp are then dropped, and one arriving later for it is dropped as late.
+
 For unambiguous matching keep `tolerance_s` below half the period of the fastest stream.
 """
 from __future__ import annotations
@@ -27,10 +33,12 @@ def stamp_ns(msg: Any) -> int:
 
 @dataclass
 class SyncStats:
-    """Counters since creation. dropped: stream -> messages dropped; reasons: reason -> messages dropped
-    ("superseded", "late", "overflow", "duplicate")."""
+    """Counters since creation. matched: sets emitted, partial: those emitted without an optional stream;
+    dropped: stream -> messages dropped; reasons: reason -> messages dropped ("superseded", "late",
+    "overflow", "duplicate")."""
     received: Counter = field(default_factory=Counter)
     matched: int = 0
+    partial: int = 0
     dropped: Counter = field(default_factory=Counter)
     reasons: Counter = field(default_factory=Counter)
 
@@ -39,10 +47,12 @@ class SyncStats:
 
 
 class ApproximateTimeSync:
-    """Matches messages of `streams` (names; the first is the pivot) by stamp. See the module docstring."""
+    """Matches messages of `streams` (names; the first is the pivot) by stamp; `optional` names streams a set
+    may lack after `optional_timeout_s` (of stamp time). See the module docstring."""
 
     def __init__(self, streams: Sequence[str], tolerance_s: float, queue_size: int = 10,
-                 stamp_of: Callable[[Any], int] = stamp_ns):
+                 stamp_of: Callable[[Any], int] = stamp_ns, optional: Sequence[str] = (),
+                 optional_timeout_s: float = 0.0):
         streams = list(streams)
         if not 2 <= len(streams) <= 4 or len(set(streams)) != len(streams):
             raise ValueError(f"need 2-4 distinct stream names, got {streams}")
@@ -50,9 +60,17 @@ class ApproximateTimeSync:
             raise ValueError(f"tolerance_s must be >= 0, got {tolerance_s}")
         if queue_size < 1:
             raise ValueError(f"queue_size must be >= 1, got {queue_size}")
+        optional = list(optional)
+        if any(o not in streams[1:] for o in optional):
+            raise ValueError(f"optional streams {optional} must be among the non-pivot streams {streams[1:]}")
+        if not optional_timeout_s >= 0:
+            raise ValueError(f"optional_timeout_s must be >= 0, got {optional_timeout_s}")
         self.streams = streams
+        self.optional = frozenset(optional)
         self.tolerance_ns = int(round(tolerance_s * NS_PER_S))
         self.queue_size = int(queue_size)
+        self.optional_wait_ns = max(int(round(optional_timeout_s * NS_PER_S)), self.tolerance_ns)
+        self._newest = -1  # newest stamp accepted on any stream: the "stream time" of the optional timeout
         self._stamp_of = stamp_of
         self._queues: dict[str, list[tuple[int, Any]]] = {s: [] for s in streams}  # sorted by stamp
         self._consumed: dict[str, int] = {}  # stream -> stamp of the newest message used or superseded
@@ -76,9 +94,11 @@ class ApproximateTimeSync:
                 self._drop(s, len(q), "superseded")
                 q.clear()
             self._consumed.clear()
+            self._newest = -1
 
     def push(self, stream: str, msg: Any) -> dict[str, Any] | None:
-        """Add one message; returns the newest complete set {stream: msg} it makes possible, else None."""
+        """Add one message; returns the newest complete set {stream: msg} it makes possible (without the
+        optional streams given up on), else None."""
         if stream not in self._queues:
             raise KeyError(f"unknown stream {stream!r} (streams: {self.streams})")
         t = self._stamp_of(msg)
@@ -87,6 +107,7 @@ class ApproximateTimeSync:
             if t <= self._consumed.get(stream, -1):
                 self._drop(stream, 1, "late")
                 return None
+            self._newest = max(self._newest, t)
             q = self._queues[stream]
             i = bisect.bisect_left(q, t, key=lambda e: e[0])
             if i < len(q) and q[i][0] == t:
@@ -114,16 +135,24 @@ class ApproximateTimeSync:
         for k in range(len(pq) - 1, -1, -1):
             t = pq[k][0]
             found = {s: self._nearest(s, t) for s in others}
-            if any(j is None for j in found.values()):
+            missing = {s for s, j in found.items() if j is None}
+            if missing and not (missing <= self.optional and self._newest - t > self.optional_wait_ns):
                 continue
             found[pivot] = k
             out = {}
             for s, j in found.items():
                 q = self._queues[s]
+                if j is None:  # an optional stream given up on: its messages up to t can no longer be used
+                    n = bisect.bisect_right(q, t, key=lambda e: e[0])
+                    self._consumed[s] = max(self._consumed.get(s, -1), t)
+                    self._drop(s, n, "superseded")
+                    del q[:n]
+                    continue
                 out[s] = q[j][1]
                 self._consumed[s] = q[j][0]
                 self._drop(s, j, "superseded")
                 del q[: j + 1]
             self.stats.matched += 1
+            self.stats.partial += int(bool(missing))
             return out
         return None

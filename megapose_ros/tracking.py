@@ -10,6 +10,9 @@ Per frame, given the 2D detections (label, box, score):
   * a track without a detection is kept on its tracked pose, and dropped when its score < score_threshold
     or after lost_after_frames frames in a row without a detection;
   * a detection that no track claims starts a new track (full estimate).
+  A frame without any detector output (`detections=None`: the detector is slower than the camera) only
+  refines the live tracks: a track is dropped when its score < score_threshold, and its count of frames
+  without a detection is left as it is (the detector said nothing about it).
   `reset()` forgets every track: the next frame starts again from the detections.
 
 The estimator is any object with `labels`, `mesh_extents(label)`, `estimate(rgb, K, detections, depth,
@@ -173,18 +176,24 @@ class PoseTracker:
             raise RuntimeError(f"estimator.{what} returned {len(results)} results for {n} inputs")
         return results
 
-    def step(self, rgb: np.ndarray, K: np.ndarray, detections: Sequence[Any], depth: np.ndarray | None = None
-             ) -> FrameOutput:
-        """One frame. rgb [H, W, 3] uint8, K [3, 3], detections with .label/.box/.score (pixels), depth
-        [H, W] float32 metres or None. Returns the objects after this frame (also kept in self.tracks).
+    def step(self, rgb: np.ndarray, K: np.ndarray, detections: Sequence[Any] | None,
+             depth: np.ndarray | None = None) -> FrameOutput:
+        """One frame. rgb [H, W, 3] uint8, K [3, 3], detections with .label/.box/.score (pixels), or None
+        when the detector gave nothing for this frame, depth [H, W] float32 metres or None. Returns the
+        objects after this frame (also kept in self.tracks).
 
         Detections of labels the estimator does not know are skipped and reported in `problems`.
         Estimator exceptions propagate (the tracks are then left as they were before the frame).
+        With detections=None, mode "estimate" has nothing to do (no objects, the tracks are kept) and mode
+        "track" refines the live tracks only (see the module docstring).
         """
         out = FrameOutput(objects=[])
+        no_detector_output = detections is None
+        if no_detector_output and self.mode == "estimate":
+            return out
         known = set(self.estimator.labels)
         dets = []
-        for d in detections:
+        for d in detections or ():
             if d.label in known:
                 dets.append(d)
             else:
@@ -227,7 +236,8 @@ class PoseTracker:
                         continue
                     missed, det_box = 0, tuple(det.box)
                 else:
-                    missed, det_box = track.frames_without_detection + 1, track.det_box
+                    missed = track.frames_without_detection + (0 if no_detector_output else 1)
+                    det_box = track.det_box
                     if score < self.score_threshold:
                         out.events["lost_low_score"] += 1
                         continue

@@ -75,3 +75,26 @@ def detections_to_boxes(msg: Detection2DArray, image_size: tuple[int, int] | Non
     Use `detections_to_boxes_checked` to also get the reason each left-out detection was rejected.
     """
     return detections_to_boxes_checked(msg, image_size)[0]
+
+
+def boxes_to_detections(boxes, header=None) -> Detection2DArray:
+    """[(label, (x1, y1, x2, y2), score or None)] pixels -> Detection2DArray (the inverse of
+    `detections_to_boxes`: one hypothesis per detection, axis-aligned box, score NaN when None), each
+    detection with `header` (default: an empty header)."""
+    from vision_msgs.msg import ObjectHypothesisWithPose
+    out = Detection2DArray()
+    if header is not None:
+        out.header = header
+    for label, (x1, y1, x2, y2), *rest in boxes:
+        score = rest[0] if rest else None
+        det = Detection2D()
+        if header is not None:
+            det.header = header
+        det.bbox.center.position.x, det.bbox.center.position.y = (x1 + x2) / 2.0, (y1 + y2) / 2.0
+        det.bbox.size_x, det.bbox.size_y = float(x2 - x1), float(y2 - y1)
+        hyp = ObjectHypothesisWithPose()
+        hyp.hypothesis.class_id = str(label)
+        hyp.hypothesis.score = float("nan") if score is None else float(score)
+        det.results.append(hyp)
+        out.detections.append(det)
+    return out

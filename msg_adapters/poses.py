@@ -108,3 +108,28 @@ def poses_to_detection3d_array(objects: Sequence[ObjectPose], header: Header) ->
             det.bbox.size.x, det.bbox.size.y, det.bbox.size.z = sx, sy, sz
         out.detections.append(det)
     return out
+
+
+def quat_xyzw_to_rotmat(q: Sequence[float]) -> np.ndarray:
+    """Quaternion (x, y, z, w), normalised first, -> rotation matrix [3, 3] float64.
+
+    Raises:
+        ValueError: a zero or non-finite quaternion.
+    """
+    x, y, z, w = np.asarray(q, dtype=np.float64).reshape(4)
+    n = np.sqrt(x * x + y * y + z * z + w * w)
+    if not np.isfinite(n) or n < 1e-12:
+        raise ValueError(f"quaternion {list(q)} is zero or not finite")
+    x, y, z, w = x / n, y / n, z / n, w / n
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def pose_msg_to_matrix(pose: Pose) -> np.ndarray:
+    """geometry_msgs/Pose -> [4, 4] float64 transform (the inverse of `pose_to_pose_msg`)."""
+    T = np.eye(4)
+    o, p = pose.orientation, pose.position
+    T[:3, :3] = quat_xyzw_to_rotmat((o.x, o.y, o.z, o.w))
+    T[:3, 3] = (p.x, p.y, p.z)
+    return T

@@ -14,6 +14,7 @@ BENCHMARKS = {
     "render": "megapose_core.benchmarks.render",
     "eval_score": "megapose_core.benchmarks.eval_score",
     "pipeline": "megapose_core.benchmarks.pipeline",
+    "node": "megapose_core.benchmarks.node",
 }
 
 

@@ -53,8 +53,22 @@ def run_data(args: argparse.Namespace) -> int:
     return 0
 
 
+def _lazy(module: str, attr: str):
+    """A sub-command function imported only when used (torch, the renderer...)."""
+    def call(*a, **k):
+        import importlib
+        return getattr(importlib.import_module(module), attr)(*a, **k)
+    return call
+
+
 SUBCOMMANDS = {
     "data": (add_data_arguments, run_data, "generate synthetic training scenes in BOP format"),
+    "refiner": (_lazy("megapose_core.training.refiner_training", "add_arguments"),
+                _lazy("megapose_core.training.refiner_training", "run"),
+                "train a refiner (render & compare, disentangled point-matching loss; torchrun/DDP ready)"),
+    "coarse": (_lazy("megapose_core.training.coarse_training", "add_arguments"),
+               _lazy("megapose_core.training.coarse_training", "run"),
+               "train a coarse model (1 positive vs. many negatives, binary cross-entropy; torchrun/DDP ready)"),
 }
 
 

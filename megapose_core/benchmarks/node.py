@@ -1,0 +1,194 @@
+"""Pose node over real topics: the node in its own process tracks one object of the bundled example, fed at
+30 Hz (frames played back and forth), mode track; poses per second, input stamp -> pose latency, the
+first (full estimate) latency, dropped frames and the node's RSS (``--soak-minutes``: RSS over time).
+
+The detector is slow here on purpose: the ground-truth box comes with the first frame only (``--detections-
+every N``: also every N-th frame), the other frames are tracked without detections (the node's
+track_without_detections). Input QoS is best effort, as from a camera driver (``--reliable`` for reliable),
+over the shared-memory transport profile of ``megapose_ros.client`` (``--builtin-transport``: Fast DDS's
+defaults, which lose most large best-effort samples between processes here).
+"""
+from __future__ import annotations
+
+import random
+import statistics
+import time
+
+import numpy as np
+
+NS = 1_000_000_000
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--duration-s", type=float, default=20.0, help="input duration (s), first frame included")
+    parser.add_argument("--soak-minutes", type=float, default=0.0,
+                        help="soak mode: run this long instead and report the node's RSS at start and end")
+    parser.add_argument("--rate-hz", type=float, default=30.0, help="input frame rate")
+    parser.add_argument("--model", default="auto",
+                        help="'auto' (embedded default if installed, else random), 'default', 'random', or an "
+                             "official name with --models-dir")
+    parser.add_argument("--models-dir", default=None)
+    parser.add_argument("--coarse-run-dir", default=None, help="own coarse run (with --refiner-run-dir)")
+    parser.add_argument("--refiner-run-dir", default=None)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--dtype", default="auto", choices=["auto", "fp32", "bf16"])
+    parser.add_argument("--threads", type=int, default=0, help="torch threads of the node (0 = all cores)")
+    parser.add_argument("--so3-grid-size", type=int, default=576, choices=[72, 576, 4608])
+    parser.add_argument("--n-refiner-iterations", type=int, default=5, help="of the first (full) estimate")
+    parser.add_argument("--detections-every", type=int, default=0,
+                        help="also send the box with every N-th frame (0: the first frame only)")
+    parser.add_argument("--detections-timeout-s", type=float, default=0.0,
+                        help="the node's detections_timeout_s (0: a frame without detections is released by the "
+                             "next frame's first message)")
+    parser.add_argument("--reliable", action="store_true", help="reliable input QoS (default best effort)")
+    parser.add_argument("--builtin-transport", action="store_true",
+                        help="Fast DDS built-in transports instead of megapose_ros.client's shared-memory profile")
+    parser.add_argument("--domain-id", type=int, default=None, help="ROS domain (default: random in 100-199)")
+    parser.add_argument("--startup-timeout-s", type=float, default=600.0)
+
+
+def _restamp(msgs: dict, stamp_ns: int) -> None:
+    sec, nanosec = divmod(int(stamp_ns), NS)
+    headers = [m.header for m in msgs.values()]
+    if "detections" in msgs:
+        headers += [d.header for d in msgs["detections"].detections]
+    for h in headers:
+        h.stamp.sec, h.stamp.nanosec = sec, nanosec
+
+
+def _resolve_model(model: str) -> str:
+    if model != "auto":
+        return model
+    from ..models.embedded import embedded_run_dirs
+    return "default" if all((d / "checkpoint.pth.tar").is_file() for d in embedded_run_dirs()) else "random"
+
+
+def run(args) -> dict:
+    from megapose_ros.client import PoseNodeClient, PoseNodeProcess, frame_messages, ros_process_env
+
+    from ..examples import bundled_example
+
+    ex = bundled_example()
+    label = ex.label
+    order = list(range(ex.n_frames)) + list(range(ex.n_frames - 2, 0, -1))  # back and forth: no jump
+    boxes = [[(label, tuple(float(v) for v in o["bbox_obj"]), 1.0)]
+             for f in ex.frames for o in f["objects"] if o["label"] == label]
+    base = {i: frame_messages(0, ex.frame_rgb(i), ex.K, boxes[i], frame_id="camera_optical") for i in order}
+    own_runs = bool(args.coarse_run_dir and args.refiner_run_dir)
+    model = "random" if own_runs else _resolve_model(args.model)
+    soak = args.soak_minutes > 0
+    duration_s = args.soak_minutes * 60.0 if soak else args.duration_s
+    domain = args.domain_id if args.domain_id is not None else random.randint(100, 199)
+    params = {"meshes_dir": str(ex.meshes_dir), "mode": "track", "model": model, "models_dir": args.models_dir,
+              "coarse_run_dir": args.coarse_run_dir if own_runs else None,
+              "refiner_run_dir": args.refiner_run_dir if own_runs else None, "labels": [label],
+              "so3_grid_size": args.so3_grid_size, "n_refiner_iterations": args.n_refiner_iterations,
+              "device": args.device, "dtype": args.dtype, "num_threads": args.threads,
+              "reliable_qos": bool(args.reliable), "track_without_detections": True,
+              "detections_timeout_s": args.detections_timeout_s, "diagnostics_period_s": 0.2}
+    result = {"benchmark": "node", "scene": "bundled", "label": label, "device": args.device,
+              "rate_hz": args.rate_hz, "duration_s": duration_s, "qos": "reliable" if args.reliable else "best_effort",
+              "detections_every": args.detections_every, "detections_timeout_s": args.detections_timeout_s,
+              "so3_grid_size": args.so3_grid_size, "soak": soak}
+
+    local = not args.builtin_transport
+    result["transport"] = "builtin" if args.builtin_transport else "shm_profile"
+    node = PoseNodeProcess(params, ros_process_env(domain, local_transport=local))
+    sent: list[int] = []
+    rss_samples: list[tuple[float, float]] = []
+    diag: dict = {}
+    try:
+        client = PoseNodeClient(domain, reliable=bool(args.reliable), name="megapose_bench_player",
+                                local_transport=local)
+        try:
+            t_start = time.monotonic()
+            state = client.wait_ready(args.startup_timeout_s)
+            result["startup_s"] = round(time.monotonic() - t_start, 2)
+            if state != "ready":
+                raise RuntimeError(f"the node is not ready ({state}): {client.diagnostics.get('last_error')}\n"
+                                   f"{node.log_text()[-2000:]}")
+            result["model"] = client.diagnostics.get("model", model)
+            result["rss_mb_ready"] = round(node.rss_mb(), 1)
+            # Frame 0 carries the box: resend it (best effort may lose it) until the node has seen detections.
+            for _ in range(20):
+                stamp = time.time_ns()
+                _restamp(base[order[0]], stamp)
+                client.publish(base[order[0]])
+                seen = client.wait_diagnostics(
+                    lambda v: int(v.get("messages_received_detections", "0")) >= 1 and
+                    int(v.get("messages_received_image", "0")) >= 1, 1.0)
+                sent.append(stamp)
+                if seen:
+                    break
+            period = 1.0 / args.rate_hz
+            t0 = time.monotonic()
+            k, next_rss = 1, t0
+            while time.monotonic() - t0 < duration_s:
+                target = t0 + k * period
+                delay = target - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                i = order[k % len(order)]
+                msgs = dict(base[i])
+                if not (args.detections_every > 0 and k % args.detections_every == 0):
+                    msgs.pop("detections")
+                stamp = time.time_ns()
+                _restamp(msgs, stamp)
+                client.publish(msgs)
+                sent.append(stamp)
+                k += 1
+                if time.monotonic() >= next_rss:
+                    rss_samples.append((round(time.monotonic() - t0, 1), round(node.rss_mb(), 1)))
+                    next_rss += 10.0 if soak else 1.0
+            # The frames still in the node: the first estimate may outlast a short run; then wait until no
+            # output came for a while (the last frame itself is never released: nothing is stamped after it).
+            client.wait_for(lambda: client.frames, args.startup_timeout_s)
+            quiet_s, n_seen = 2.0, -1
+            while len(client.frames) != n_seen:
+                n_seen = len(client.frames)
+                client.wait_for(lambda: len(client.frames) != n_seen, quiet_s)
+            rss_samples.append((round(time.monotonic() - t0, 1), round(node.rss_mb(), 1)))
+            client.wait_diagnostics(lambda v: True, 1.0)
+            diag = dict(client.diagnostics)
+            frames = {s: f for s, f in client.frames.items() if f.detections is not None}
+        finally:
+            client.close()
+    finally:
+        code, stop_s = node.stop()
+
+    first_stamp = next((s for s in sent if s in frames), None)
+    result["frames_sent"] = len(sent)
+    result["frames_with_poses"] = len(frames)
+    result["dropped_frames"] = len(sent) - len(frames)
+    if first_stamp is not None:
+        first = frames[first_stamp]
+        result["estimate_latency_ms"] = round((first.received_ns - first_stamp) / 1e6, 1)
+        later = sorted((f for s, f in frames.items() if s > first_stamp and f.received_ns >= first.received_ns),
+                       key=lambda f: f.received_ns)
+        poses = [f for f in later if f.detections.detections]
+        # latency in steady state: frames sent after the first pose (those queued during the first estimate
+        # are as old as it; they are counted in track_hz, not here, unless there is nothing else)
+        steady = [f for f in poses if f.stamp_ns >= first.received_ns] or poses
+        lat = [(f.received_ns - f.stamp_ns) / 1e6 for f in steady]
+        span = (later[-1].received_ns - first.received_ns) / 1e9 if later else 0.0
+        result["track_hz"] = round(len(poses) / span, 2) if span > 0 else 0.0
+        result["latency_ms_median"] = round(statistics.median(lat), 1) if lat else None
+        result["latency_ms_p90"] = round(float(np.percentile(lat, 90)), 1) if lat else None
+        result["tracked_frames"] = len(poses)
+    else:
+        result.update(estimate_latency_ms=None, track_hz=0.0, latency_ms_median=None, latency_ms_p90=None,
+                      tracked_frames=0)
+    for key in ("estimate_steps", "track_steps", "frames_without_detections", "frames_dropped_stale",
+                "messages_dropped_sync", "messages_received_image", "messages_received_detections"):
+        result[f"node_{key}"] = int(diag.get(key, 0) or 0)
+    result["rss_mb"] = rss_samples[-1][1] if rss_samples else None
+    if soak and rss_samples:
+        # start: the first sample once the node has tracked a while (30 s, or a quarter of a short soak)
+        warm_s = min(30.0, duration_s / 4)
+        start = next((r for t, r in rss_samples if t >= warm_s), rss_samples[0][1])
+        result["rss_mb_start"], result["rss_mb_end"] = start, rss_samples[-1][1]
+        result["rss_growth_mb"] = round(rss_samples[-1][1] - start, 1)
+        result["rss_samples_mb"] = [r for _, r in rss_samples]
+    result["node_exit_code"], result["node_stop_s"] = code, round(stop_s, 2)
+    result["node_log"] = str(node.log_path)
+    return result

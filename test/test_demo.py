@@ -1,0 +1,72 @@
+"""megapose-demo end to end (the node in its own process, real topics) on 3 frames of the bundled example
+with small random ResNet-18 runs, and its fallback to the random model while the embedded one is missing."""
+import json
+import random
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import ros_helpers
+from ros_helpers import REPO
+
+
+@pytest.fixture(scope="module")
+def small_runs(tmp_path_factory):
+    from megapose_core.models import random_pose_model, save_run_dir
+    root = tmp_path_factory.mktemp("demo_runs")
+    save_run_dir(random_pose_model("coarse", seed=1, backbone_str="vanilla_resnet18"), root / "coarse")
+    save_run_dir(random_pose_model("refiner", seed=2, backbone_str="vanilla_resnet18"), root / "refiner")
+    return root / "coarse", root / "refiner"
+
+
+@pytest.mark.timeout(240)
+def test_demo_writes_poses_and_overlays(small_runs, tmp_path):
+    out = tmp_path / "demo_out"
+    domain = random.randint(100, 199)
+    cmd = [sys.executable, "-m", "megapose_core.cli.demo", "--out", str(out), "--frames", "3",
+           "--labels", "obj_000250", "--so3-grid-size", "72", "--n-refiner-iterations", "1",
+           "--coarse-run-dir", str(small_runs[0]), "--refiner-run-dir", str(small_runs[1]),
+           "--domain-id", str(domain), "--timeout-s", "150"]
+    proc = subprocess.run(cmd, env=ros_helpers.ros_env(domain), cwd=REPO, capture_output=True, text=True, timeout=220)
+    text = proc.stdout + proc.stderr
+    assert proc.returncode == 0, text[-4000:]
+    data = json.loads((out / "poses.json").read_text())
+    frames = data["frames"]
+    assert [f["frame"] for f in frames] == [0, 1, 2]
+    stamps = [f["stamp"]["sec"] * 10**9 + f["stamp"]["nanosec"] for f in frames]
+    assert stamps == sorted(stamps) and len(set(stamps)) == 3
+    ids = set()
+    for f in frames:
+        (obj,) = f["objects"]
+        assert obj["label"] == "obj_000250"
+        T = np.asarray(obj["TCO"])
+        assert T.shape == (4, 4) and np.isfinite(T).all() and T[2, 3] > 0
+        assert np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-4)
+        assert np.isfinite(obj["translation_error_mm"]) and 0 <= obj["rotation_error_deg"] <= 180
+        ids.add(obj["id"])
+    assert len(ids) == 1  # one track across the frames
+    s = data["summary"]
+    assert s["frames_with_poses"] == 3 and s["poses"] == 3 and s["node_exit_code"] == 0
+    assert s["estimate_steps"] >= 1 and s["track_steps"] >= 1
+    assert sorted(p.name for p in out.glob("overlay_*.png")) == [f"overlay_{i:06d}.png" for i in range(3)]
+    import cv2
+    panel = cv2.imread(str(out / "overlay_000000.png"))
+    assert panel.shape == (480, 3 * 640, 3)
+    assert "3/3 frames, 3 poses; median error" in proc.stdout and "Hz" in proc.stdout
+    assert "Traceback" not in text and "Traceback" not in (out / "node.log").read_text()
+
+
+def test_missing_embedded_model_falls_back_to_random(monkeypatch, tmp_path):
+    from megapose_core.cli import demo
+    from megapose_core.models import embedded
+    monkeypatch.setattr(embedded, "embedded_run_dirs", lambda: (tmp_path / "c", tmp_path / "r"))
+    model, notice = demo.resolve_model("default")
+    assert model == "random" and "NOTICE" in notice and "not installed" in notice
+    assert demo.resolve_model("megapose-1.0-RGB") == ("megapose-1.0-RGB", None)
+    for d in ("c", "r"):
+        (tmp_path / d).mkdir()
+        (tmp_path / d / "checkpoint.pth.tar").write_bytes(b"x")
+    assert demo.resolve_model("default") == ("default", None)
+    assert demo.build_parser().parse_args([]).out == demo.DEFAULT_OUT

@@ -1,0 +1,28 @@
+"""`megapose-bench node` end to end, short (the node in its own process, best-effort topics at 30 Hz, the
+bundled example, small random ResNet-18 runs): the result has every field and sane values."""
+import argparse
+import random
+
+import pytest
+
+
+@pytest.mark.timeout(240)
+def test_node_benchmark_short_run(tmp_path, monkeypatch):
+    from megapose_core.benchmarks import node as bench_node
+    from megapose_core.models import random_pose_model, save_run_dir
+    save_run_dir(random_pose_model("coarse", seed=1, backbone_str="vanilla_resnet18"), tmp_path / "c")
+    save_run_dir(random_pose_model("refiner", seed=2, backbone_str="vanilla_resnet18"), tmp_path / "r")
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    parser = argparse.ArgumentParser()
+    bench_node.add_arguments(parser)
+    args = parser.parse_args(["--duration-s", "3", "--so3-grid-size", "72", "--n-refiner-iterations", "1",
+                              "--coarse-run-dir", str(tmp_path / "c"), "--refiner-run-dir", str(tmp_path / "r"),
+                              "--domain-id", str(random.randint(100, 199)), "--startup-timeout-s", "120"])
+    r = bench_node.run(args)
+    for key in ("track_hz", "latency_ms_median", "estimate_latency_ms", "dropped_frames", "rss_mb"):
+        assert key in r, r
+    assert r["node_exit_code"] == 0 and r["node_stop_s"] < 2.0, r
+    assert r["frames_sent"] >= 60 and r["frames_with_poses"] >= 1, r
+    assert r["estimate_latency_ms"] > 0 and r["node_estimate_steps"] >= 1, r
+    assert r["rss_mb"] > 100 and r["rss_mb_ready"] > 100, r
+    assert 0 <= r["dropped_frames"] < r["frames_sent"]
