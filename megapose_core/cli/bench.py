@@ -15,6 +15,7 @@ BENCHMARKS = {
     "eval_score": "megapose_core.benchmarks.eval_score",
     "pipeline": "megapose_core.benchmarks.pipeline",
     "node": "megapose_core.benchmarks.node",
+    "train": "megapose_core.benchmarks.train",
 }
 
 

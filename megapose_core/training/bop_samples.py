@@ -218,8 +218,9 @@ class BopTrainingData:
             for scene in scenes:
                 self._index_scene(scene, models, prefix, info, min_visib_fract, min_px_visib)
         if not self.images:
-            raise BopTrainingDataError(f"no valid training instance in {list(paths)} (complete scenes with an "
-                                       f"instance of visib_fract >= {min_visib_fract} and >= {min_px_visib} visible px)")
+            raise BopTrainingDataError(
+                f"no valid training instance in {list(paths)} (complete scenes with an instance of "
+                f"visib_fract >= {min_visib_fract} and >= {min_px_visib} visible px)")
         self.labels = sorted(self.mesh_paths)
 
     def _index_scene(self, scene: Path, models: Path, prefix: str, info: dict, min_visib: float, min_px: int):

@@ -34,7 +34,6 @@ import sys
 import time
 from typing import Any, Dict, Optional, Sequence
 
-import numpy as np
 import torch
 
 from ..inference.network_inputs import InputLayout, build_network_inputs
@@ -126,7 +125,8 @@ class CoarseStep:
                 out["logit_negative"] = float(logits[~pos].mean())
             has_pos = pos.any(1)
             if has_pos.any():   # is the positive the top-scored hypothesis of its sample?
-                out["top1_positive"] = float((logits[has_pos].argmax(1) == pos[has_pos].float().argmax(1)).float().mean())
+                top = logits[has_pos].argmax(1) == pos[has_pos].float().argmax(1)
+                out["top1_positive"] = float(top.float().mean())
         return out
 
 

@@ -437,7 +437,9 @@ def add_common_arguments(p, *, batch_size: int, backbone: str, epoch_size: int) 
     g.add_argument("--min-visib-fract", type=float, default=0.1, help="smallest visible fraction of a sample")
     g.add_argument("--resize", type=int, nargs=2, metavar=("H", "W"), default=None,
                    help="bring every image to H x W (official input_resize 540 720); default: native size")
-    g.add_argument("--workers", type=int, default=0, help="data-loading processes per rank (0: in the loop)")
+    g.add_argument("--workers", type=int, default=0,
+                   help="data-loading processes per rank (0: in the loop); spawned, so a launching script "
+                        "needs a __main__ guard (megapose-train has one)")
     g.add_argument("--no-augmentation", action="store_true", help="no RGB / background / cutout augmentation")
     g.add_argument("--cutout-p", type=float, default=0.25,
                    help="probability of random occluders over the target (not official; 0 = official recipe)")
