@@ -21,6 +21,8 @@ def add_arguments(parser) -> None:
                         help="'auto' (embedded default if installed, else random ResNet-34), 'default', 'random', "
                              "or an official name with --models-dir")
     parser.add_argument("--models-dir", default=None)
+    parser.add_argument("--coarse-run-dir", default=None, help="time these training runs instead of --model")
+    parser.add_argument("--refiner-run-dir", default=None)
     parser.add_argument("--data", default=None, help="a shared/ folder holding data/lmo")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--dtype", default="auto", choices=["auto", "fp32", "bf16"])
@@ -67,8 +69,9 @@ def run(args) -> dict:
     est = PoseEstimator.create(meshes_dir, model=model, models_dir=args.models_dir, device=args.device,
                                labels=[label], dtype=args.dtype, num_threads=threads,
                                so3_grid_size=args.so3_grid_size, n_refiner_iterations=args.n_refiner_iterations,
-                               compile=args.compile)
-    result = {"benchmark": "pipeline", "device": args.device, "scene": scene, "model": model,
+                               compile=args.compile, coarse_run_dir=args.coarse_run_dir,
+                               refiner_run_dir=args.refiner_run_dir)
+    result = {"benchmark": "pipeline", "device": args.device, "scene": scene, "model": est.model_name,
               "backbone": est.refiner_model.backbone_str, "threads": threads,
               "dtype": "bf16" if resolve_dtype(args.dtype, args.device) is not None else "fp32",
               "so3_grid_size": args.so3_grid_size, "compiled": bool(args.compile)}
