@@ -476,3 +476,20 @@ def loop_options_from_args(args) -> LoopOptions:
                        decay_fraction=args.decay_fraction, save_every_minutes=args.save_every_minutes,
                        log_every=args.log_every, amp=args.amp, seed=args.seed, checkpoint_dtype=args.checkpoint_dtype,
                        device=args.device, threads=args.threads, tensorboard=not args.no_tensorboard)
+
+
+def train_and_report(train, data, recipe, opts, ctx, args) -> int:
+    """Run ``train(data, recipe, opts, ctx, workers=..., data_paths=...)``, print its JSON summary line on
+    rank 0 and release the process group; the shared tail of the ``megapose-train`` sub-commands."""
+    import json
+    try:
+        t0 = time.time()
+        result = train(data, recipe, opts, ctx, workers=args.workers, data_paths=args.data)
+        if ctx.is_main:
+            print(json.dumps({"run_dir": str(result.run_dir), "steps": result.steps, "samples": result.samples,
+                              "epochs": result.epochs, "elapsed_s": round(result.elapsed_s, 1),
+                              "session_s": round(time.time() - t0, 1), "resumed": result.resumed,
+                              "loss": result.last_losses.get("loss")}, sort_keys=True))
+    finally:
+        cleanup_distributed()
+    return 0

@@ -29,9 +29,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
-import time
 from typing import Any, Dict, Optional, Sequence
 
 import numpy as np
@@ -43,7 +41,7 @@ from ..inference.stages import layout_of
 from ..models import config_from_dict, create_pose_model
 from .augmentation import AugmentationConfig
 from .bop_samples import BopTrainingData, SurfacePoints, TrainingBatch, batch_iterator, possible_gt
-from .distributed import (DistContext, LoopOptions, StepContext, TrainingResult, add_common_arguments,
+from .distributed import (train_and_report, DistContext, LoopOptions, StepContext, TrainingResult, add_common_arguments,
                           cleanup_distributed, init_distributed, loop_options_from_args, process_renderer,
                           train_loop)
 from .losses import pose_errors, refiner_loss
@@ -228,14 +226,4 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"megapose-train refiner: error: {exc}", file=sys.stderr)
         return 2
-    try:
-        t0 = time.time()
-        result = train_refiner(data, recipe, opts, ctx, workers=args.workers, data_paths=args.data)
-        if ctx.is_main:
-            print(json.dumps({"run_dir": str(result.run_dir), "steps": result.steps, "samples": result.samples,
-                              "epochs": result.epochs, "elapsed_s": round(result.elapsed_s, 1),
-                              "session_s": round(time.time() - t0, 1), "resumed": result.resumed,
-                              "loss": result.last_losses.get("loss")}, sort_keys=True))
-    finally:
-        cleanup_distributed()
-    return 0
+    return train_and_report(train_refiner, data, recipe, opts, ctx, args)
