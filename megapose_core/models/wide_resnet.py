@@ -17,7 +17,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .resnet import conv3x3
+
+from .resnet import conv3x3, init_weights
 
 __all__ = ["BasicBlockV2", "WideResNet", "WideResNet18", "WideResNet34"]
 
@@ -78,12 +79,7 @@ class WideResNet(nn.Module):
         self.layer4 = self._make_layer(widths[3], layers[3], stride=2)
         self.n_input_channels = n_inputs
         self.n_features = int(512 * width)
-        for m in self.modules():
-            if isinstance(m, nn.Conv2d):
-                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
-            elif isinstance(m, nn.BatchNorm2d):
-                nn.init.ones_(m.weight)
-                nn.init.zeros_(m.bias)
+        init_weights(self)
 
     def _make_layer(self, planes: int, n_blocks: int, stride: int) -> nn.Sequential:
         downsample = None
