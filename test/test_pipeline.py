@@ -153,3 +153,32 @@ def test_fp32_and_bf16_agree(scene, renderer):
     R_err = np.degrees(np.arccos(np.clip((np.trace(bf16.TCO[:3, :3].T @ fp32.TCO[:3, :3]) - 1) / 2, -1, 1)))
     assert R_err < 1.0
     assert abs(bf16.score - fp32.score) < 0.05
+
+
+def test_track_score_read_from_the_refiner_input_equals_a_separate_scoring(scene, renderer):
+    """The default tracking score reuses the refiner's view 0; it must equal scoring that pose on its own."""
+    from megapose_core.inference.stages import Observation, refine_poses, score_poses
+    rgb, K, dets, db = scene
+    coarse = random_pose_model("coarse", seed=3, backbone_str="resnet18_width=0.25").eval()
+    refiner = random_pose_model("refiner", seed=4, backbone_str="resnet18_width=0.25").eval()
+    est = PoseEstimator(db, coarse, refiner, InferenceSettings(so3_grid_size=72), renderer=renderer)
+    assert est.scorer_reads_refiner_input
+    start = est.estimate(rgb, K, dets, n_refiner_iterations=0)
+    previous = [(r.label, r.TCO) for r in start]
+    fast = est.track(rgb, K, previous, n_refiner_iterations=2)
+    official = est.track(rgb, K, previous, n_refiner_iterations=2, rescore=True)
+    obs = Observation(images=torch.from_numpy(rgb.copy()).permute(2, 0, 1).float().div(255)[None],
+                      K=torch.tensor(K, dtype=torch.float32)[None])
+    ids = torch.zeros(len(previous), dtype=torch.long)
+    labels = [label for label, _ in previous]
+    history = refine_poses(refiner, obs, ids, torch.tensor(np.stack([T for _, T in previous]), dtype=torch.float32),
+                           labels, db, renderer, 2)
+    logits_input = score_poses(coarse, obs, ids, history[-2], labels, db, renderer)
+    logits_refined = score_poses(coarse, obs, ids, history[-1], labels, db, renderer)
+    for j, (f, o) in enumerate(zip(fast, official)):
+        assert np.allclose(f.TCO, o.TCO, atol=1e-6) and np.allclose(f.TCO, history[-1][j].numpy(), atol=1e-6)
+        assert f.score == pytest.approx(1 / (1 + np.exp(-float(logits_input[j]))), abs=1e-5)
+        assert o.score == pytest.approx(1 / (1 + np.exp(-float(logits_refined[j]))), abs=1e-5)
+        assert f.timings["scoring"] == 0.0 and o.timings["scoring"] > 0
+    # Scores of random networks differ between the two poses: the test could tell them apart.
+    assert not torch.allclose(logits_input, logits_refined, atol=1e-4)

@@ -20,7 +20,8 @@ from ..geometry.camera import check_K
 from ..hypotheses import DEFAULT_SO3_GRID_SIZE, load_so3_grid
 from ..meshes import MeshDatabase
 from .icp import refine_poses_icp
-from .stages import Observation, coarse_hypotheses, layout_of, refine_poses, score_poses
+from .stages import (Observation, coarse_hypotheses, layout_of, refine_and_score_input, refine_poses, score_poses,
+                     shares_view0_input)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,6 +73,9 @@ class InferenceSettings:
         run_icp: ICP on depth after scoring (needs depth).
         coarse_chunk / refiner_chunk: hypotheses per network batch (memory bound).
         progress: show tqdm progress bars (stderr) on the coarse and refiner stages.
+        track_rescore: tracking scores the refined pose with its own render (the official order of
+            ``forward_scoring_model``) instead of the pose fed to the last refiner iteration, whose
+            rendering the refiner input already holds (one render and one crop fewer per object).
     """
 
     so3_grid_size: int = DEFAULT_SO3_GRID_SIZE
@@ -81,6 +85,7 @@ class InferenceSettings:
     coarse_chunk: int = 32
     refiner_chunk: int = 8
     progress: bool = False
+    track_rescore: bool = False
 
 
 class PoseEstimator:
@@ -108,6 +113,7 @@ class PoseEstimator:
         self.refiner_model = refiner_model.to(self.device).eval()
         layout_of(self.coarse_model)
         self.refiner_layout = layout_of(self.refiner_model)
+        self.scorer_reads_refiner_input = shares_view0_input(layout_of(self.coarse_model), self.refiner_layout)
         self.settings = settings or InferenceSettings()
         self.model_name = model_name
         if renderer is None:
@@ -309,19 +315,30 @@ class PoseEstimator:
         return results
 
     def track(self, rgb: np.ndarray, K: np.ndarray, previous: Iterable[tuple[str, np.ndarray]],
-              depth: np.ndarray | None = None, n_refiner_iterations: int = 1) -> list[PoseEstimate]:
-        """Tracking step: refine each object from its previous pose, rescore with the coarse network.
+              depth: np.ndarray | None = None, n_refiner_iterations: int = 1,
+              rescore: bool | None = None) -> list[PoseEstimate]:
+        """Tracking step: refine each object from its previous pose and score it with the coarse network.
 
-        The score (sigmoid of the coarse logit on the refined pose) is the confidence a caller thresholds
-        to detect a lost track.
+        The score (sigmoid of a coarse logit) is the confidence a caller thresholds to detect a lost track.
+        By default it is the score of the pose fed to the last refiner iteration — with one iteration, the
+        previous pose on this image — read from the refiner's own input (its view 0 is the coarse input),
+        so it costs one coarse forward and no render. ``rescore=True`` (or ``settings.track_rescore``)
+        scores the refined pose with a render of its own instead (the official order; one render more).
 
         Args:
             previous: (label, TCO [4, 4]) of each tracked object.
+            n_refiner_iterations: refiner iterations (0: only score the previous pose).
+            rescore: see above; None = ``settings.track_rescore``.
 
         Returns:
-            one :class:`PoseEstimate` per object; ``box`` is the box of the projected refined pose.
+            one :class:`PoseEstimate` per object; ``box`` is the box of the projected refined pose;
+            ``timings`` has "refiner", "scoring" (0 when the score came with the refiner input) and "total".
         """
         t0 = time.perf_counter()
+        n_iter = int(n_refiner_iterations)
+        if n_iter < 0:
+            raise ValueError(f"n_refiner_iterations must be >= 0, got {n_refiner_iterations}")
+        rescore = self.settings.track_rescore if rescore is None else bool(rescore)
         obs = self._observation(rgb, K, depth)
         prev = [(label, np.asarray(T, dtype=np.float64)) for label, T in previous]
         results = [PoseEstimate(label=l, TCO=None) for l, _ in prev]
@@ -339,13 +356,20 @@ class PoseEstimator:
         TCO = torch.tensor(np.stack([prev[i][1] for i in keep]), dtype=torch.float32)
         ids = torch.zeros(len(keep), dtype=torch.long)
         t = time.perf_counter()
-        refined = refine_poses(self.refiner_model, obs, ids, TCO, labels, self.mesh_db, self.renderer,
-                               int(n_refiner_iterations), self.settings.refiner_chunk)[-1]
-        t_ref = time.perf_counter() - t
-        t = time.perf_counter()
-        logits = score_poses(self.coarse_model, obs, ids, refined, labels, self.mesh_db, self.renderer,
-                             self.settings.coarse_chunk)
-        t_score = time.perf_counter() - t
+        if rescore or n_iter == 0 or not self.scorer_reads_refiner_input:
+            refined = refine_poses(self.refiner_model, obs, ids, TCO, labels, self.mesh_db, self.renderer,
+                                   n_iter, self.settings.refiner_chunk)[-1]
+            t_ref = time.perf_counter() - t
+            t = time.perf_counter()
+            logits = score_poses(self.coarse_model, obs, ids, refined, labels, self.mesh_db, self.renderer,
+                                 self.settings.coarse_chunk)
+            t_score = time.perf_counter() - t
+        else:
+            history, logits = refine_and_score_input(self.refiner_model, self.coarse_model, obs, ids, TCO, labels,
+                                                     self.mesh_db, self.renderer, n_iter,
+                                                     self.settings.refiner_chunk)
+            refined = history[-1]
+            t_ref, t_score = time.perf_counter() - t, 0.0
         boxes = self.project_boxes(labels, refined, obs.K[0])
         total = time.perf_counter() - t0
         for j, i in enumerate(keep):

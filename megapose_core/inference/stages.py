@@ -110,6 +110,20 @@ def coarse_hypotheses(obs: Observation, image_ids: torch.Tensor, boxes: torch.Te
     return out
 
 
+def shares_view0_input(scorer_layout: InputLayout, refiner_layout: InputLayout) -> bool:
+    """True when the coarse network's input is the first channels of the refiner's input.
+
+    The refiner's view 0 is the pose itself, rendered with the crop intrinsics of the observation crop,
+    which is exactly the coarse input of that pose (crop, then RGB [+ normals] [+ depth] of one view),
+    provided both networks see the same observation and view channels.
+    """
+    return (scorer_layout.n_views == 1 and scorer_layout.input_depth == refiner_layout.input_depth
+            and scorer_layout.render_normals == refiner_layout.render_normals
+            and scorer_layout.render_depth == refiner_layout.render_depth
+            and (not scorer_layout.render_depth and not scorer_layout.input_depth
+                 or scorer_layout.depth_normalization == refiner_layout.depth_normalization))
+
+
 @torch.inference_mode()
 def refine_poses(model, obs: Observation, image_ids: torch.Tensor, TCO: torch.Tensor, labels: Sequence[str],
                  mesh_db: MeshDatabase, renderer, n_iterations: int, chunk_size: int = 8,
@@ -124,20 +138,58 @@ def refine_poses(model, obs: Observation, image_ids: torch.Tensor, TCO: torch.Te
         n_iterations + 1 tensors [B, 4, 4]: the input, then the output of each iteration. An update that
         diverges (non-finite pose or t_z <= 0) leaves that hypothesis at its previous pose.
     """
+    return _refine(model, None, obs, image_ids, TCO, labels, mesh_db, renderer, n_iterations, chunk_size,
+                   progress)[0]
+
+
+@torch.inference_mode()
+def refine_and_score_input(model, scorer, obs: Observation, image_ids: torch.Tensor, TCO: torch.Tensor,
+                           labels: Sequence[str], mesh_db: MeshDatabase, renderer, n_iterations: int,
+                           chunk_size: int = 8) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """:func:`refine_poses`, plus the coarse logits of the poses fed to the last iteration.
+
+    The coarse network reads the first channels of the last iteration's refiner input (its view 0 is
+    the coarse input of that pose, see :func:`shares_view0_input`), so the score costs one coarse
+    forward and no render. With one iteration, that is the score of the starting pose on this image.
+
+    Returns:
+        (history as :func:`refine_poses`, [B] float32 logits of ``history[-2]``).
+
+    Raises:
+        ValueError: the two networks do not share the view-0 input, or ``n_iterations`` < 1.
+    """
+    if n_iterations < 1:
+        raise ValueError("refine_and_score_input needs at least one refiner iteration")
+    if not shares_view0_input(layout_of(scorer), layout_of(model)):
+        raise ValueError("the coarse network's input is not the refiner's view 0 (different channels)")
+    return _refine(model, scorer, obs, image_ids, TCO, labels, mesh_db, renderer, n_iterations, chunk_size, None)
+
+
+def _refine(model, scorer, obs, image_ids, TCO, labels, mesh_db, renderer, n_iterations, chunk_size, progress):
     layout = layout_of(model)
     if layout.input_depth and not obs.has_depth:
         raise ValueError("this refiner needs depth (RGB-D model): give a depth image")
     images = obs.images if layout.input_depth else obs.images[:, :3]
+    n_scorer_channels = None
+    logits = None
+    if scorer is not None:
+        scorer_layout = layout_of(scorer)
+        n_scorer_channels = (4 if scorer_layout.input_depth else 3) + scorer_layout.channels_per_view
+        logits = torch.empty(TCO.shape[0], dtype=torch.float32)
     history = [TCO.clone()]
     current = TCO.clone()
-    for _ in range(n_iterations):
+    for iteration in range(n_iterations):
+        last = iteration == n_iterations - 1
         updated = torch.empty_like(current)
         for sl in _chunks(current.shape[0], chunk_size):
             ids = image_ids[sl]
             inputs = build_network_inputs(images, obs.K[ids], current[sl], labels[sl], mesh_db, renderer, layout,
                                           image_ids=ids)
-            out = model(inputs.x.to(_model_device(model))).float().cpu()
+            x = inputs.x.to(_model_device(model))
+            out = model(x).float().cpu()
             updated[sl] = apply_refiner_output(inputs.TCO, inputs.K_crop, out, inputs.tCR)
+            if last and scorer is not None:
+                logits[sl] = scorer(x[:, :n_scorer_channels].to(_model_device(scorer)))[:, 0].float().cpu()
         # A diverging update (non-finite, or the object behind the camera) keeps the previous pose.
         bad = ~torch.isfinite(updated).all(-1).all(-1) | (updated[:, 2, 3] <= 0)
         updated[bad] = current[bad]
@@ -145,7 +197,7 @@ def refine_poses(model, obs: Observation, image_ids: torch.Tensor, TCO: torch.Te
         history.append(current.clone())
         if progress is not None:
             progress.update(1)
-    return history
+    return history, logits
 
 
 def _model_device(model) -> torch.device:

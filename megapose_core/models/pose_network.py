@@ -32,7 +32,9 @@ def make_backbone(backbone_str: str, n_inputs: int) -> nn.Module:
     - ``"vanilla_resnet34"``: torchvision ResNet-34 with ``fc`` 512→512 (the released models);
     - ``"vanilla_resnet18"``: the same with ResNet-18 stages (this package's smaller option);
     - ``"resnet34"`` / ``"resnet18"``: WideResNet34 / WideResNet18 (width 1);
-    - ``"resnet34_width=W"``: WideResNet34 with width W.
+    - ``"resnet34_width=W"``: WideResNet34 with width W;
+    - ``"resnet18_width=W"``: WideResNet18 with width W (this package's, for the small embedded model;
+      W may be a fraction, e.g. 0.25 → stages of 16, 32, 64, 128 channels).
 
     The returned module has ``n_features`` (size of the feature vector fed to the heads).
     """
@@ -51,9 +53,17 @@ def make_backbone(backbone_str: str, n_inputs: int) -> nn.Module:
         except ValueError:
             raise ConfigError(f"bad width in backbone_str {backbone_str!r}") from None
         return WideResNet34(n_inputs=n_inputs, width=width)
+    if isinstance(backbone_str, str) and backbone_str.startswith("resnet18_width="):
+        try:
+            width = float(backbone_str.split("=", 1)[1])
+        except ValueError:
+            raise ConfigError(f"bad width in backbone_str {backbone_str!r}") from None
+        if not (0 < width <= 4) or int(64 * width) < 1 or 64 * width != int(64 * width):
+            raise ConfigError(f"width in {backbone_str!r} must make 64·W a positive integer (e.g. 0.25, 0.5, 1)")
+        return WideResNet18(n_inputs=n_inputs, width=width)
     raise ConfigError(
         f"unknown backbone_str {backbone_str!r}; expected 'vanilla_resnet34', 'vanilla_resnet18', "
-        "'resnet34', 'resnet18' or 'resnet34_width=W'"
+        "'resnet34', 'resnet18', 'resnet34_width=W' or 'resnet18_width=W'"
     )
 
 
