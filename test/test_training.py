@@ -357,3 +357,25 @@ def test_run_folders_load_resume_and_run_in_the_pipeline(demo, tmp_path):
     assert logits.shape == (2,) and torch.isfinite(logits).all()
     cfg = refiner_config_dict(recipe, opts, ["x"])
     assert cfg["init_euler_deg_std"] == [15.0, 15.0, 15.0] and cfg["init_trans_std"] == [0.01, 0.01, 0.05]
+
+
+def test_vxvy_output_scale_is_folded_into_saved_checkpoints(tmp_path):
+    """Training may scale the vx, vy outputs; the saved run folder is a plain network with the same forward."""
+    from megapose_core.models import random_pose_model
+    from megapose_core.training.distributed import save_checkpoint
+    net = random_pose_model("refiner", seed=0, backbone_str="resnet18_width=0.25").eval()
+    x = torch.rand(2, net.n_input_channels, 240, 320)
+    with torch.no_grad():
+        plain = net(x)
+        scale = [1.0] * 9
+        scale[6] = scale[7] = 20.0
+        net.set_pose_output_scale(scale)
+        scaled = net(x)
+        assert torch.allclose(scaled[:, 6:8], 20 * plain[:, 6:8], rtol=1e-5, atol=1e-5)
+        assert torch.allclose(scaled[:, [0, 1, 2, 3, 4, 5, 8]], plain[:, [0, 1, 2, 3, 4, 5, 8]])
+        save_checkpoint(net, tmp_path / "run", net.config, epoch=1, dtype="float32")
+        loaded = load_pose_model(tmp_path / "run")
+        assert loaded.pose_output_scale is None and net.pose_output_scale is not None   # the original keeps training
+        assert torch.allclose(loaded(x), scaled, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="9 positive"):
+        net.set_pose_output_scale([1.0, 2.0])

@@ -14,7 +14,7 @@ CPU speed: :meth:`PoseNetwork.configure_inference` switches on bf16 autocast and
 from __future__ import annotations
 
 import dataclasses
-from typing import Dict, Optional
+from typing import Sequence, Dict, Optional
 
 import torch
 from torch import nn
@@ -97,6 +97,9 @@ class PoseNetwork(nn.Module):
         self.epoch: Optional[int] = None
         self.autocast_dtype: Optional[torch.dtype] = None
         self.channels_last = False
+        # Training-time reparameterisation of the pose head (None = official forward); see
+        # set_pose_output_scale. Checkpoints hold the folded head, so loaders never see it.
+        self.pose_output_scale: Optional[torch.Tensor] = None
 
     # -- facts for the pipeline ------------------------------------------------------------------
     @property
@@ -134,6 +137,38 @@ class PoseNetwork(nn.Module):
         self.to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
         return self
 
+    def set_pose_output_scale(self, scale: Optional[Sequence[float]]) -> "PoseNetwork":
+        """Multiply the 9 pose outputs by ``scale`` [9] (training only; None = official forward).
+
+        The official outputs vx, vy are pixels of the crop (tens of px for a centimetre), while the other
+        outputs are O(1): with Adam, whose steps are ~lr per weight, a head that must reach tens learns
+        that part slowly. Scaling those outputs is a change of variables of the head only;
+        :meth:`folded` gives the equivalent plain network (head rows and bias multiplied), which is
+        what checkpoints store.
+        """
+        if scale is None:
+            self.pose_output_scale = None
+            return self
+        if not hasattr(self, "pose_fc"):
+            raise ValueError("only a network with a pose head (refiner) has pose outputs to scale")
+        t = torch.as_tensor(scale, dtype=torch.float32).flatten()
+        if t.shape != (POSE_DIM,) or not bool(torch.isfinite(t).all()) or bool((t <= 0).any()):
+            raise ValueError(f"pose output scale must be {POSE_DIM} positive numbers, got {scale!r}")
+        self.pose_output_scale = t.to(self.pose_fc.weight.device)
+        return self
+
+    def folded(self) -> "PoseNetwork":
+        """A copy whose pose head includes :attr:`pose_output_scale` (the same forward, official form)."""
+        import copy
+        net = copy.deepcopy(self)
+        if net.pose_output_scale is not None:
+            with torch.no_grad():
+                s = net.pose_output_scale.to(net.pose_fc.weight.device, net.pose_fc.weight.dtype)
+                net.pose_fc.weight.mul_(s[:, None])
+                net.pose_fc.bias.mul_(s)
+            net.pose_output_scale = None
+        return net
+
     # -- forward ---------------------------------------------------------------------------------
     def features(self, x: torch.Tensor) -> torch.Tensor:
         """Backbone features [B, n_features] (official ``net_forward`` pooling rule)."""
@@ -149,6 +184,8 @@ class PoseNetwork(nn.Module):
         out: Dict[str, torch.Tensor] = {}
         if hasattr(self, "pose_fc"):
             out["pose"] = self.pose_fc(feat)
+            if self.pose_output_scale is not None:
+                out["pose"] = out["pose"] * self.pose_output_scale.to(out["pose"].dtype)
         if hasattr(self, "views_logits_head"):
             out["renderings_logits"] = self.views_logits_head(feat)
         return out

@@ -65,6 +65,7 @@ class RefinerRecipe:
     n_points_loss: int = 2000
     random_ambient_light: bool = True
     pose_head_init: str = "identity"
+    vxvy_scale: float = 1.0
 
     def n_iterations_at(self, progress: float) -> int:
         """Official ramp ``min(epoch // interval + 1, n_iterations)`` in run fractions."""
@@ -93,7 +94,7 @@ def refiner_config_dict(recipe: RefinerRecipe, opts: LoopOptions, data_paths: Se
         "batch_size": opts.batch_size, "global_batch_size": opts.batch_size * world_size,
         "epoch_size": opts.epoch_size, "max_minutes": opts.max_minutes, "max_steps": opts.max_steps,
         "warmup_fraction": opts.warmup_fraction, "decay_fraction": opts.decay_fraction,
-        "amp": opts.amp, "pose_head_init": recipe.pose_head_init,
+        "amp": opts.amp, "pose_head_init": recipe.pose_head_init, "train_vxvy_output_scale": recipe.vxvy_scale,
         "train_datasets": [{"ds_name": str(p)} for p in data_paths], "renderer": "megapose_core",
         "hardware": {"n_gpus": world_size},
     }
@@ -187,6 +188,13 @@ def train_refiner(data: BopTrainingData, recipe: RefinerRecipe, opts: LoopOption
         init_pose_head_identity(model)
     elif recipe.pose_head_init != "default":
         raise ValueError(f"pose head init must be identity or default, got {recipe.pose_head_init!r}")
+    if recipe.vxvy_scale != 1.0:
+        scale = [1.0] * 9
+        scale[6] = scale[7] = float(recipe.vxvy_scale)
+        model.set_pose_output_scale(scale)
+        with torch.no_grad():   # keep the initial update as it was (identity head: no shift)
+            model.pose_fc.weight[6:8] /= recipe.vxvy_scale
+            model.pose_fc.bias[6:8] /= recipe.vxvy_scale
     layout = layout_of(model)
     batches = lambda restart: batch_iterator(data, opts.batch_size, seed=opts.seed, rank=ctx.rank, restart=restart,
                                              workers=workers)
@@ -210,6 +218,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--n-points-loss", type=int, default=2000)
     g.add_argument("--no-random-ambient", action="store_true", help="renders at full ambient light")
     g.add_argument("--pose-head-init", choices=("identity", "default"), default="identity")
+    g.add_argument("--vxvy-scale", type=float, default=1.0,
+                   help="training-time scale of the vx, vy outputs (pixels; e.g. 20 learns the x-y shift much "
+                        "sooner); folded into the saved head, so checkpoints stay official (1 = official)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -220,7 +231,7 @@ def run(args: argparse.Namespace) -> int:
                                add_iteration_fraction=args.add_iteration_fraction,
                                euler_deg_std=tuple(args.euler_deg_std), trans_std=tuple(args.trans_std),
                                n_points_loss=args.n_points_loss, random_ambient_light=not args.no_random_ambient,
-                               pose_head_init=args.pose_head_init)
+                               pose_head_init=args.pose_head_init, vxvy_scale=args.vxvy_scale)
         ctx = init_distributed(opts.device, opts.threads)
         data = _make_data(args, args.depth)
     except ValueError as exc:
