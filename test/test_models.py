@@ -1,6 +1,7 @@
 """MegaPose networks and the official checkpoint loader (megapose_core.models)."""
 from __future__ import annotations
 
+import copy
 import os
 import pickle
 import textwrap
@@ -537,5 +538,13 @@ def test_bf16_autocast_and_channels_last_close_to_fp32():
     out = _forward(model, x)
     assert out.dtype == torch.float32
     assert (out - ref).abs().max() <= 0.05 * ref.abs().max() + 1e-3
+    cast = copy.deepcopy(model).configure_inference(autocast_dtype=torch.bfloat16, channels_last=True,
+                                                    cast_weights=True)   # lossy: on a copy
+    assert cast.pose_fc.weight.dtype == torch.bfloat16
+    out = _forward(cast, x)
+    assert out.dtype == torch.float32
+    assert (out - ref).abs().max() <= 0.05 * ref.abs().max() + 1e-3
+    with pytest.raises(ValueError, match="cast_weights"):
+        cast.configure_inference(cast_weights=True)
     model.configure_inference()
     torch.testing.assert_close(_forward(model, x), ref, rtol=0, atol=1e-6)

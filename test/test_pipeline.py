@@ -144,15 +144,16 @@ def test_fp32_and_bf16_agree(scene, renderer):
     est = PoseEstimator(db, coarse, refiner, InferenceSettings(so3_grid_size=72, refiner_chunk=8), renderer=renderer)
     start = est.estimate(rgb, K, dets[:1], n_refiner_iterations=0)[0]
     fp32 = est.track(rgb, K, [(start.label, start.TCO)], n_refiner_iterations=1)[0]
-    for net in (coarse, refiner):
-        net.configure_inference(autocast_dtype=torch.bfloat16, channels_last=True)
-    bf16 = est.track(rgb, K, [(start.label, start.TCO)], n_refiner_iterations=1)[0]
     moved = np.linalg.norm(fp32.TCO[:3, 3] - start.TCO[:3, 3])
     assert moved > 1e-3, "the test refiner must actually move the pose"
-    assert np.linalg.norm(bf16.TCO[:3, 3] - fp32.TCO[:3, 3]) < 0.05 * moved + 1e-4
-    R_err = np.degrees(np.arccos(np.clip((np.trace(bf16.TCO[:3, :3].T @ fp32.TCO[:3, :3]) - 1) / 2, -1, 1)))
-    assert R_err < 1.0
-    assert abs(bf16.score - fp32.score) < 0.05
+    for cast_weights in (False, True):   # autocast, and the CPU path of PoseEstimator.create (bf16 weights)
+        for net in (coarse, refiner):
+            net.configure_inference(autocast_dtype=torch.bfloat16, channels_last=True, cast_weights=cast_weights)
+        bf16 = est.track(rgb, K, [(start.label, start.TCO)], n_refiner_iterations=1)[0]
+        assert np.linalg.norm(bf16.TCO[:3, 3] - fp32.TCO[:3, 3]) < 0.05 * moved + 1e-4
+        R_err = np.degrees(np.arccos(np.clip((np.trace(bf16.TCO[:3, :3].T @ fp32.TCO[:3, :3]) - 1) / 2, -1, 1)))
+        assert R_err < 1.0
+        assert abs(bf16.score - fp32.score) < 0.05
 
 
 def test_track_score_read_from_the_refiner_input_equals_a_separate_scoring(scene, renderer):

@@ -171,7 +171,9 @@ class PoseEstimator:
         merged = dataclasses.replace(base, **settings)
         autocast = resolve_dtype(dtype, device)
         for net in (coarse, refiner):
-            net.configure_inference(autocast_dtype=autocast, channels_last=True)
+            # On CPU the weights are cast once (no per-layer casts); CUDA keeps autocast.
+            net.configure_inference(autocast_dtype=autocast, channels_last=True,
+                                    cast_weights=autocast is not None and torch.device(device).type == "cpu")
             if compile:
                 net.backbone = torch.compile(net.backbone, dynamic=False)
         return cls(mesh_db, coarse, refiner, merged, device=device, model_name=model)

@@ -97,6 +97,7 @@ class PoseNetwork(nn.Module):
         self.epoch: Optional[int] = None
         self.autocast_dtype: Optional[torch.dtype] = None
         self.channels_last = False
+        self.cast_weights = False
         # Training-time reparameterisation of the pose head (None = official forward); see
         # set_pose_output_scale. Checkpoints hold the folded head, so loaders never see it.
         self.pose_output_scale: Optional[torch.Tensor] = None
@@ -120,20 +121,29 @@ class PoseNetwork(nn.Module):
 
     # -- speed options ---------------------------------------------------------------------------
     def configure_inference(
-        self, autocast_dtype: Optional[torch.dtype] = None, channels_last: bool = False
+        self, autocast_dtype: Optional[torch.dtype] = None, channels_last: bool = False,
+        cast_weights: bool = False,
     ) -> "PoseNetwork":
         """Set CPU/GPU speed options; returns ``self``.
 
         ``autocast_dtype=torch.bfloat16`` runs the forward under ``torch.autocast`` (CPU or CUDA,
         following the input's device); outputs are cast back to float32. Results then differ from
         float32 by ~1e-2 relative, so keep it off where official numbers must be matched.
-        ``channels_last=True`` converts the weights (and each input) to NHWC, usually faster with
-        oneDNN on CPU. ``torch.compile`` is optional and can wrap the configured module.
+        ``cast_weights=True`` (with an ``autocast_dtype``) stores the weights in that dtype and casts the
+        input once instead: no per-layer casts, which on a small network at batch 1 are ~40 % of the CPU
+        time (batch-norm then also runs in that dtype). Casting rounds the weights: a later call without
+        it keeps the rounded values (reload the model to get the float32 weights back). ``channels_last=True`` converts the weights (and
+        each input) to NHWC, usually faster with oneDNN on CPU. ``torch.compile`` is optional and can
+        wrap the configured module.
         """
         if autocast_dtype not in (None, torch.bfloat16, torch.float16):
             raise ValueError(f"autocast_dtype must be None, bfloat16 or float16, got {autocast_dtype}")
+        if cast_weights and autocast_dtype is None:
+            raise ValueError("cast_weights needs an autocast_dtype (the dtype to cast the weights to)")
         self.autocast_dtype = autocast_dtype
+        self.cast_weights = bool(cast_weights)
         self.channels_last = bool(channels_last)
+        self.to(dtype=autocast_dtype if cast_weights else torch.float32)
         self.to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
         return self
 
@@ -197,6 +207,10 @@ class PoseNetwork(nn.Module):
                 f"{self.kind} network expects input [B, {self.n_input_channels}, H, W], "
                 f"got {tuple(x.shape)}"
             )
+        if self.cast_weights:
+            x = x.to(dtype=self.autocast_dtype,
+                     memory_format=torch.channels_last if self.channels_last else torch.contiguous_format)
+            return {k: v.float() for k, v in self._heads(x).items()}
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
         if self.autocast_dtype is None:
