@@ -88,9 +88,9 @@ class NetworkInputs:
     """One render-and-compare batch.
 
     Attributes:
-        x: [B, C, 240, 320] network input = cat(images_crop, renders).
-        images_crop: [B, 3 or 4, 240, 320] observation crop (depth normalised when present).
-        renders: [B, V × (3 | 6 | 7), 240, 320].
+        x: [B, C, 240, 320] network input = cat(images_crop, renders), in the dtype / memory format asked.
+        images_crop: [B, 3 or 4, 240, 320] float32 observation crop (depth normalised when present).
+        renders: [B, V × (3 | 6 | 7), 240, 320] the render channels of ``x`` (a view of it).
         TCO: [B, 4, 4] normalised input poses; tCR: [B, 3] anchors.
         K_crop: [B, 3, 3] crop intrinsics of view 0 (the pose update uses them).
         KV_crop: [B, V, 3, 3]; TCV_O: [B, V, 4, 4]; boxes_rend, boxes_crop: [B, 4].
@@ -110,8 +110,8 @@ class NetworkInputs:
 
 def build_network_inputs(images: torch.Tensor, K: torch.Tensor, TCO: torch.Tensor, labels: Sequence[str],
                          mesh_db: MeshDatabase, renderer, layout: InputLayout,
-                         image_ids: torch.Tensor | None = None, crop_hw: tuple[int, int] = CROP_HW
-                         ) -> NetworkInputs:
+                         image_ids: torch.Tensor | None = None, crop_hw: tuple[int, int] = CROP_HW,
+                         x_dtype: torch.dtype = torch.float32, channels_last: bool = False) -> NetworkInputs:
     """Assemble the input of a coarse or refiner network for B pose hypotheses.
 
     Args:
@@ -123,6 +123,8 @@ def build_network_inputs(images: torch.Tensor, K: torch.Tensor, TCO: torch.Tenso
         renderer: a :class:`megapose_core.rendering.Renderer` over the same meshes.
         layout: :class:`InputLayout` of the network.
         image_ids: [B] index into ``images`` (default: one image, or image b for hypothesis b).
+        x_dtype, channels_last: dtype and memory format of ``x`` (the network's, e.g. bfloat16 NHWC on
+            CPU), so that the parts are written into it once, converting on the way, with no cast later.
 
     Returns:
         :class:`NetworkInputs`.
@@ -151,15 +153,23 @@ def build_network_inputs(images: torch.Tensor, K: torch.Tensor, TCO: torch.Tenso
     outputs = ("rgb",) + (("normals",) if layout.render_normals else ()) + (("depth",) if layout.render_depth else ())
     rendered = renderer.render(labels_mv, TCV_O.reshape(B * V, 4, 4), KV_crop.reshape(B * V, 3, 3),
                                resolution=crop_hw, outputs=outputs)
-    parts = [rendered.rgb]
+    # One output tensor, each part copied into its channels (no concatenations, one dtype conversion).
+    n_obs = images_crop.shape[1]
+    x = torch.empty((B, n_obs + V * layout.channels_per_view, *crop_hw), dtype=x_dtype, device=images_crop.device,
+                    memory_format=torch.channels_last if channels_last else torch.contiguous_format)
+    views = x[:, n_obs:].unflatten(1, (V, layout.channels_per_view))          # [B, V, c, h, w] view of x
+    views[:, :, 0:3].copy_(rendered.rgb.unflatten(0, (B, V)))
+    c = 3
     if layout.render_normals:
-        parts.append(rendered.normals)
+        views[:, :, c:c + 3].copy_(rendered.normals.unflatten(0, (B, V)))
+        c += 3
     if layout.render_depth:
-        parts.append(normalize_depth(rendered.depth, tCR[:, 2].repeat_interleave(V), layout.depth_normalization))
-    renders = torch.cat(parts, dim=1).reshape(B, V * layout.channels_per_view, *crop_hw)
+        depth = normalize_depth(rendered.depth, tCR[:, 2].repeat_interleave(V), layout.depth_normalization)
+        views[:, :, c:c + 1].copy_(depth.unflatten(0, (B, V)))
     if layout.input_depth:
         images_crop = torch.cat((images_crop[:, :3], normalize_depth(images_crop[:, 3:4], tCR[:, 2],
                                                                      layout.depth_normalization)), dim=1)
-    x = torch.cat((images_crop, renders.to(images_crop.dtype)), dim=1)
+    x[:, :n_obs].copy_(images_crop)
+    renders = x[:, n_obs:]
     return NetworkInputs(x=x, images_crop=images_crop, renders=renders, TCO=TCO, tCR=tCR, K_crop=geo.K_crop,
                          KV_crop=KV_crop, TCV_O=TCV_O, boxes_rend=geo.boxes_rend, boxes_crop=geo.boxes_crop)

@@ -54,6 +54,13 @@ class Observation:
         return self.images.shape[1] == 4
 
 
+def input_format(model) -> dict:
+    """``x_dtype`` / ``channels_last`` of a network's input (see ``PoseNetwork.configure_inference``)."""
+    cast = getattr(model, "cast_weights", False)
+    return {"x_dtype": model.autocast_dtype if cast else torch.float32,
+            "channels_last": bool(getattr(model, "channels_last", False))}
+
+
 def _chunks(n: int, size: int):
     for start in range(0, n, size):
         yield slice(start, min(n, start + size))
@@ -81,7 +88,7 @@ def score_poses(model, obs: Observation, image_ids: torch.Tensor, TCO: torch.Ten
         rows = finite[sl]
         ids = image_ids[rows]
         inputs = build_network_inputs(images, obs.K[ids], TCO[rows], [labels[i] for i in rows.tolist()], mesh_db,
-                                      renderer, layout, image_ids=ids)
+                                      renderer, layout, image_ids=ids, **input_format(model))
         logits[rows] = model(inputs.x.to(_model_device(model)))[:, 0].float().cpu()
         if progress is not None:
             progress.update(len(rows))
@@ -184,7 +191,7 @@ def _refine(model, scorer, obs, image_ids, TCO, labels, mesh_db, renderer, n_ite
         for sl in _chunks(current.shape[0], chunk_size):
             ids = image_ids[sl]
             inputs = build_network_inputs(images, obs.K[ids], current[sl], labels[sl], mesh_db, renderer, layout,
-                                          image_ids=ids)
+                                          image_ids=ids, **input_format(model))
             x = inputs.x.to(_model_device(model))
             out = model(x).float().cpu()
             updated[sl] = apply_refiner_output(inputs.TCO, inputs.K_crop, out, inputs.tCR)
