@@ -45,7 +45,7 @@ from visualization_msgs.msg import MarkerArray
 
 from megapose_ros.flow import KeyedThrottle, LatestSlot, RateMeter
 from megapose_ros.overlay import draw_overlay
-from megapose_ros.time_sync import ApproximateTimeSync
+from megapose_ros.time_sync import ApproximateTimeSync, stamp_ns
 from megapose_ros.tracking import PoseTracker
 from msg_adapters.camera_info import camera_info_has_distortion, camera_info_to_K
 from msg_adapters.detections import detections_to_boxes_checked
@@ -56,6 +56,7 @@ from msg_adapters.poses import ObjectPose, pose_to_msg, poses_to_detection3d_arr
 
 NODE_NAME = "megapose"
 SO3_GRID_SIZES = (72, 512, 576, 4608)  # megapose_core.hypotheses.SO3_GRID_SIZES (+ 512, an alias of 576)
+SYNC_POLL_PERIOD_S = 0.003  # how often the wall-clock detections timeout is checked (when on)
 SHUTDOWN_JOIN_S = 1.0  # the worker gets this long to finish its frame; SIGINT/SIGTERM exit within 2 s
 
 # name -> (default, description). Types follow the defaults; `labels` is a string array.
@@ -94,6 +95,11 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
                              "detections once a message of any input stream stamped more than this (and more "
                              "than sync_tolerance_s) after it has arrived. Keep it above the detector's "
                              "latency: detections arriving later than that are dropped as late."),
+    "detections_wall_timeout_s": (-1.0, "Mode track with track_without_detections, while objects are tracked: "
+                                  "also process a frame without detections once its image has waited this long "
+                                  "(wall clock) for them, instead of until the next frame arrives (lower latency "
+                                  "with a live camera; detections arriving later are dropped as late). "
+                                  "Negative: off (stamp time only, as for a replayed bag)."),
     "use_depth": (False, "Also subscribe to depth (16UC1 mm or 32FC1 m) and give it to the estimator."),
     "labels": (Parameter.Type.STRING_ARRAY, "Only these labels are estimated (empty or unset = all)."),
     "sync_tolerance_s": (0.01, "Largest stamp difference (s) between the image and the other streams of a set."),
@@ -126,6 +132,9 @@ class PoseNode(Node):
         self._last_error, self._last_error_time = "", 0.0
         self._frames_processed = 0
         self._latency_s = self._processing_s = float("nan")
+        # Where latency goes: stamp -> image callback (transport), callback -> worker start (queue).
+        self._image_arrival_ns: dict[int, int] = {}   # stamp -> wall time of the image callback (bounded)
+        self._input_delay_s = self._queue_wait_s = float("nan")
         self._n_objects = 0
         self._stage = ""  # of the last processed frame: estimate | track | track+estimate | idle
         self._last_frame_stamp_ns = -1
@@ -141,7 +150,11 @@ class PoseNode(Node):
         self._detections_optional = self.cfg["mode"] == "track" and self.cfg["track_without_detections"]
         self._sync = ApproximateTimeSync(streams, self.cfg["sync_tolerance_s"], self.cfg["sync_queue_size"],
                                          optional=["detections"] if self._detections_optional else [],
-                                         optional_timeout_s=self.cfg["detections_timeout_s"])
+                                         optional_timeout_s=self.cfg["detections_timeout_s"],
+                                         optional_wall_timeout_s=(self.cfg["detections_wall_timeout_s"]
+                                                                  if self.cfg["detections_wall_timeout_s"] >= 0
+                                                                  and self._detections_optional else None))
+        self._sync.optional_wall_enabled = False   # nothing tracked yet: wait for detections
         self._slot = LatestSlot()
         if self.cfg["reliable_qos"]:
             qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
@@ -226,6 +239,13 @@ class PoseNode(Node):
     def _on_message(self, stream: str, msg: Any) -> None:
         if stream == "image":
             self._image_rate.tick()
+            try:
+                with self._lock:
+                    self._image_arrival_ns[stamp_ns(msg)] = time.time_ns()
+                    while len(self._image_arrival_ns) > 64:
+                        del self._image_arrival_ns[next(iter(self._image_arrival_ns))]
+            except Exception:
+                pass   # no stamp: the sync reports it
         try:
             match = self._sync.push(stream, msg)
         except Exception as e:  # e.g. a message without a header stamp
@@ -296,8 +316,14 @@ class PoseNode(Node):
             return
         self._state = "ready"
         self.get_logger().info("estimator ready")
+        wall_rule = self._sync.optional_wall_timeout_s is not None
         while not self._stop.is_set():
-            frame = self._slot.get(timeout=0.2)
+            # With the wall-clock detections timeout the idle worker itself checks the sync every few ms
+            # (no executor timer: that would cost the executor thread CPU at every tick).
+            polling = wall_rule and self._sync.optional_wall_enabled
+            frame = self._slot.get(timeout=SYNC_POLL_PERIOD_S if polling else 0.2)
+            if frame is None and polling:
+                frame = self._sync.poll()
             if frame is None:
                 continue
             if self._reset_requested.is_set():
@@ -308,6 +334,8 @@ class PoseNode(Node):
                 self._process(frame)
             except Exception as e:  # last line of defence: never let the worker die
                 self._problem("internal", f"{type(e).__name__}: {e}")
+            # The wall-clock rule only serves frames that the tracker can use without detections.
+            self._sync.optional_wall_enabled = bool(self._tracker.tracks)
 
     def _convert_inputs(self, frame: dict[str, Any]):
         """Messages -> (rgb, K, boxes or None without detections, depth) or None (the problem reported)."""
@@ -347,6 +375,16 @@ class PoseNode(Node):
 
     def _process(self, frame: dict[str, Any]) -> None:
         t0 = time.monotonic()
+        start_ns = time.time_ns()
+        try:
+            image_stamp = stamp_ns(frame["image"])
+        except Exception:
+            image_stamp = None
+        with self._lock:
+            arrival = self._image_arrival_ns.pop(image_stamp, None)
+            if arrival is not None:
+                self._input_delay_s = (arrival - image_stamp) / 1e9
+                self._queue_wait_s = (start_ns - arrival) / 1e9
         inputs = self._convert_inputs(frame)
         if inputs is None:
             return
@@ -404,6 +442,8 @@ class PoseNode(Node):
                 "output_rate_hz": self._output_rate.rate(),
                 "latency_s": self._latency_s,
                 "processing_s": self._processing_s,
+                "input_delay_s": self._input_delay_s,
+                "queue_wait_s": self._queue_wait_s,
                 "frames_processed": self._frames_processed,
                 "frames_dropped_stale": self._slot.dropped,
                 "messages_dropped_sync": sync.total_dropped(),

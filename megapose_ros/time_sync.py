@@ -11,6 +11,11 @@ match in every required stream but not in some optional one is emitted without i
 moved on, i.e. once any stream has a message stamped more than max(optional_timeout_s, tolerance_s) after
 it. Time is that of the stamps, never the wall clock, so a replayed bag behaves like the live stream. The
 optional messages up to its stamp are then dropped, and one arriving later for it is dropped as late.
+With a live camera the next message may be a frame period away; `optional_wall_timeout_s` (off by default)
+also gives up on the optional streams of the newest pivot message once it has waited that long on the
+wall clock (checked on each push and on `poll()`); only the newest pivot message is then emitted (older
+ones would only add latency), so a frame waits for its own required messages. It applies only while `optional_wall_enabled` is set (a caller clears it when it
+cannot use a set without the optional streams, e.g. a tracker with nothing to track).
 
 For unambiguous matching keep `tolerance_s` below half the period of the fastest stream.
 """
@@ -52,7 +57,8 @@ class ApproximateTimeSync:
 
     def __init__(self, streams: Sequence[str], tolerance_s: float, queue_size: int = 10,
                  stamp_of: Callable[[Any], int] = stamp_ns, optional: Sequence[str] = (),
-                 optional_timeout_s: float = 0.0):
+                 optional_timeout_s: float = 0.0, optional_wall_timeout_s: float | None = None,
+                 clock: Callable[[], float] | None = None):
         streams = list(streams)
         if not 2 <= len(streams) <= 4 or len(set(streams)) != len(streams):
             raise ValueError(f"need 2-4 distinct stream names, got {streams}")
@@ -70,6 +76,15 @@ class ApproximateTimeSync:
         self.tolerance_ns = int(round(tolerance_s * NS_PER_S))
         self.queue_size = int(queue_size)
         self.optional_wait_ns = max(int(round(optional_timeout_s * NS_PER_S)), self.tolerance_ns)
+        if optional_wall_timeout_s is not None and not optional_wall_timeout_s >= 0:
+            raise ValueError(f"optional_wall_timeout_s must be >= 0 or None, got {optional_wall_timeout_s}")
+        self.optional_wall_timeout_s = optional_wall_timeout_s
+        self.optional_wall_enabled = True
+        if clock is None:
+            import time
+            clock = time.monotonic
+        self._clock = clock
+        self._arrival: dict[int, float] = {}  # pivot stamp -> wall time of its arrival
         self._newest = -1  # newest stamp accepted on any stream: the "stream time" of the optional timeout
         self._stamp_of = stamp_of
         self._queues: dict[str, list[tuple[int, Any]]] = {s: [] for s in streams}  # sorted by stamp
@@ -94,6 +109,7 @@ class ApproximateTimeSync:
                 self._drop(s, len(q), "superseded")
                 q.clear()
             self._consumed.clear()
+            self._arrival.clear()
             self._newest = -1
 
     def push(self, stream: str, msg: Any) -> dict[str, Any] | None:
@@ -109,6 +125,8 @@ class ApproximateTimeSync:
                 return None
             self._newest = max(self._newest, t)
             q = self._queues[stream]
+            if stream == self.streams[0] and self.optional_wall_timeout_s is not None:
+                self._arrival.setdefault(t, self._clock())
             i = bisect.bisect_left(q, t, key=lambda e: e[0])
             if i < len(q) and q[i][0] == t:
                 q[i] = (t, msg)
@@ -118,7 +136,24 @@ class ApproximateTimeSync:
             if len(q) > self.queue_size:
                 del q[0]
                 self._drop(stream, 1, "overflow")
+            if len(self._arrival) > self.queue_size:   # bounded: only the queued pivot messages
+                queued = {e[0] for e in self._queues[self.streams[0]]}
+                self._arrival = {s_: a for s_, a in self._arrival.items() if s_ in queued}
             return self._match()
+
+    def poll(self) -> dict[str, Any] | None:
+        """The newest complete set that the wall-clock timeout now allows (None when off or none)."""
+        if self.optional_wall_timeout_s is None:
+            return None
+        with self._lock:
+            return self._match()
+
+    def _wall_rule_on(self) -> bool:
+        return self.optional_wall_timeout_s is not None and self.optional_wall_enabled
+
+    def _waited_long_enough(self, t: int) -> bool:
+        arrived = self._arrival.get(t)
+        return arrived is not None and self._clock() - arrived >= self.optional_wall_timeout_s
 
     def _nearest(self, stream: str, t: int) -> int | None:
         """Index of the message of `stream` nearest to stamp t if within tolerance, else None."""
@@ -136,7 +171,12 @@ class ApproximateTimeSync:
             t = pq[k][0]
             found = {s: self._nearest(s, t) for s in others}
             missing = {s for s, j in found.items() if j is None}
-            if missing and not (missing <= self.optional and self._newest - t > self.optional_wait_ns):
+            if self._wall_rule_on():
+                # Only the newest frame: its missing messages are on their way (or it waits out the wall
+                # timeout for the optional ones); an older frame would only add latency.
+                if missing and not (missing <= self.optional and self._waited_long_enough(t)):
+                    return None
+            elif missing and not (missing <= self.optional and self._newest - t > self.optional_wait_ns):
                 continue
             found[pivot] = k
             out = {}
@@ -154,5 +194,7 @@ class ApproximateTimeSync:
                 del q[: j + 1]
             self.stats.matched += 1
             self.stats.partial += int(bool(missing))
+            if self._arrival:
+                self._arrival = {s_: a for s_, a in self._arrival.items() if s_ > t}
             return out
         return None

@@ -282,3 +282,27 @@ def test_frame_messages_and_node_command():
                              "x": None, "timeout": 0.5}, executable="/bin/node")
     assert cmd == ["/bin/node", "--ros-args", "-p", "mode:=track", "-p", "use_depth:=true", "-p", "labels:=[a, b]",
                    "-p", "so3_grid_size:=72", "-p", "timeout:=0.5"]
+
+
+def test_optional_wall_timeout_releases_a_frame_without_waiting_for_the_next_one():
+    now = [100.0]
+    s = ApproximateTimeSync(["image", "camera_info", "detections"], 0.005, 10, optional=["detections"],
+                            optional_timeout_s=0.1, optional_wall_timeout_s=0.004, clock=lambda: now[0])
+    assert s.push("image", msg(0)) is None and s.push("camera_info", msg(0)) is None
+    assert s.poll() is None                      # 0 ms waited
+    now[0] += 0.003
+    assert s.poll() is None                      # 3 ms < 4 ms
+    now[0] += 0.002
+    assert stamps(s.poll()) == {"image": 0, "camera_info": 0}
+    assert s.push("detections", msg(0)) is None and s.stats.reasons["late"] == 1
+    # A caller that cannot use a frame without detections switches the wall rule off.
+    s.optional_wall_enabled = False
+    s.push("image", msg(33)); s.push("camera_info", msg(33))
+    now[0] += 1.0
+    assert s.poll() is None
+    assert stamps(s.push("detections", msg(33))) == {"image": 33, "camera_info": 33, "detections": 33}
+    # Off by default; bounded bookkeeping whatever arrives.
+    assert sync().poll() is None
+    for k in range(100):
+        s.push("image", msg(100 + 33 * k))
+    assert len(s._arrival) <= s.queue_size + 1

@@ -40,6 +40,13 @@ def add_arguments(parser) -> None:
     parser.add_argument("--detections-timeout-s", type=float, default=0.0,
                         help="the node's detections_timeout_s (0: a frame without detections is released by the "
                              "next frame's first message)")
+    parser.add_argument("--detections-wall-timeout-s", type=float, default=0.005,
+                        help="the node's detections_wall_timeout_s: a tracked frame without detections is processed "
+                             "this long after its image arrived (live-camera setting; negative: off, the frame then "
+                             "waits for the next frame's messages)")
+    parser.add_argument("--score-threshold", type=float, default=None,
+                        help="the node's score_threshold (default: the node's own; 'random' weights and early "
+                             "training runs score everything low, so time them with 0)")
     parser.add_argument("--reliable", action="store_true", help="reliable input QoS (default best effort)")
     parser.add_argument("--builtin-transport", action="store_true",
                         help="Fast DDS built-in transports instead of megapose_ros.client's shared-memory profile")
@@ -85,11 +92,15 @@ def run(args) -> dict:
               "so3_grid_size": args.so3_grid_size, "n_refiner_iterations": args.n_refiner_iterations,
               "device": args.device, "dtype": args.dtype, "num_threads": args.threads,
               "reliable_qos": bool(args.reliable), "track_without_detections": True,
-              "detections_timeout_s": args.detections_timeout_s, "diagnostics_period_s": 0.2}
+              "detections_timeout_s": args.detections_timeout_s,
+              "detections_wall_timeout_s": args.detections_wall_timeout_s, "diagnostics_period_s": 0.2}
+    if args.score_threshold is not None:
+        params["score_threshold"] = float(args.score_threshold)
     result = {"benchmark": "node", "scene": "bundled", "label": label, "device": args.device,
               "rate_hz": args.rate_hz, "duration_s": duration_s, "qos": "reliable" if args.reliable else "best_effort",
               "detections_every": args.detections_every, "detections_timeout_s": args.detections_timeout_s,
-              "so3_grid_size": args.so3_grid_size, "soak": soak}
+              "detections_wall_timeout_s": args.detections_wall_timeout_s,
+              "so3_grid_size": args.so3_grid_size, "soak": soak, "score_threshold": params.get("score_threshold")}
 
     local = not args.builtin_transport
     result["transport"] = "builtin" if args.builtin_transport else "shm_profile"
@@ -181,6 +192,11 @@ def run(args) -> dict:
     for key in ("estimate_steps", "track_steps", "frames_without_detections", "frames_dropped_stale",
                 "messages_dropped_sync", "messages_received_image", "messages_received_detections"):
         result[f"node_{key}"] = int(diag.get(key, 0) or 0)
+    for key in ("processing_s", "latency_s", "input_delay_s", "queue_wait_s"):   # the node's view of its last frame
+        try:
+            result[f"node_last_{key[:-2]}_ms"] = round(1000 * float(diag.get(key, "nan")), 1)
+        except ValueError:
+            result[f"node_last_{key[:-2]}_ms"] = None
     result["rss_mb"] = rss_samples[-1][1] if rss_samples else None
     if soak and rss_samples:
         # start: the first sample once the node has tracked a while (30 s, or a quarter of a short soak)
