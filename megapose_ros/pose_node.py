@@ -66,7 +66,8 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "mode": ("estimate", "estimate: full estimate on every frame; track: refine each object from its previous "
              "pose, full estimate only for new or lost objects."),
     "device": ("cpu", "Torch device: cpu | cuda | cuda:N."),
-    "model": ("default", "Model: 'default' (the bundled one), 'random' (smoke test: random weights) or an "
+    "model": ("default", "Model: 'default' (the bundled one), 'random' (smoke test: random ResNet-34 weights), "
+              "'random:<backbone_str>' (random weights of a smaller backbone, e.g. random:resnet18_width=0.25) or an "
               "official name such as megapose-1.0-RGB (then its checkpoints are read from models_dir)."),
     "coarse_run_dir": ("", "Training run folder of the coarse network (official layout: config.yaml + "
                        "checkpoint.pth.tar, e.g. written by megapose-train). Give both run folders or neither; "

@@ -115,3 +115,25 @@ def test_depth_normalizations():
     assert torch.equal(normalize_depth(d, z, "tCR_center_clamp"), torch.tensor([[[[-1.0, -0.5, 0.0, 2.0]]]]))
     with pytest.raises(ValueError, match="unknown depth normalization"):
         normalize_depth(d, z, "bogus")
+
+
+@pytest.mark.parametrize("dtype,channels_last", [(torch.float32, False), (torch.bfloat16, True)])
+def test_direct_render_writes_equal_the_copied_parts(setup, dtype, channels_last):
+    """One object (renders written straight into x) equals the same object inside a batch (copied parts),
+    in float32 NCHW and in the CPU fast format (bfloat16 NHWC), which only rounds the float32 input."""
+    g, db, renderer, image, K, label, inputs = setup
+    TCO = torch.from_numpy(g["TCO_raw"])
+    for layout, obs in ((REFINER_RGB_LAYOUT, image[:, :3]), (COARSE_LAYOUT, image[:, :3]),
+                        (REFINER_RGBD_LAYOUT, image)):
+        batch = build_network_inputs(obs, K, TCO, [label] * 2, db, renderer, layout)        # float32, copied
+        for b in range(2):
+            one = build_network_inputs(obs, K[b:b + 1], TCO[b:b + 1], [label], db, renderer, layout,
+                                       x_dtype=dtype, channels_last=channels_last)
+            assert one.x.dtype == dtype and one.x.is_contiguous(
+                memory_format=torch.channels_last if channels_last else torch.contiguous_format)
+            n_obs = 3 + layout.input_depth
+            # Renders: exactly the copied ones (after the same rounding). The crop may differ by float32
+            # summation order (roi_align's row band depends on the boxes of a batch): 1 bf16 step at most.
+            assert torch.equal(one.x[:, n_obs:].float(), batch.x[b:b + 1, n_obs:].to(dtype).float()), layout
+            tol = 1e-6 if dtype == torch.float32 else 8e-3
+            assert torch.allclose(one.x[:, :n_obs].float(), batch.x[b:b + 1, :n_obs], rtol=tol, atol=1e-6), layout

@@ -133,7 +133,9 @@ class PoseEstimator:
 
         Args:
             meshes_dir: folder of meshes (``<label>.ply`` or ``<label>/<mesh>``).
-            model: "default" (the embedded model), "random" (smoke mode: random weights), or an official
+            model: "default" (the embedded model), "random" (smoke mode: random weights, ResNet-34 as the
+                official networks), "random:<backbone_str>" (random weights of another backbone, e.g.
+                ``random:resnet18_width=0.25`` to time a small network), or an official
                 name (``megapose-1.0-RGB``, ``-RGBD``, ``-RGB-multi-hypothesis``, ``-RGB-multi-hypothesis-icp``)
                 resolved in ``models_dir``.
             use_depth: run ICP on depth when the model asks for it (named ``-icp``) — depth must then be given.
@@ -156,8 +158,10 @@ class PoseEstimator:
             from ..models import load_pose_model
             coarse, refiner = load_pose_model(coarse_run_dir, device=device), load_pose_model(refiner_run_dir, device=device)
             model = f"{Path(coarse_run_dir).name}+{Path(refiner_run_dir).name}"
-        elif model == "random":
-            coarse, refiner = random_pose_model("coarse", seed=0), random_pose_model("refiner", seed=1)
+        elif model == "random" or model.startswith("random:"):
+            backbone = model.split(":", 1)[1] if ":" in model else "vanilla_resnet34"
+            coarse = random_pose_model("coarse", seed=0, backbone_str=backbone)
+            refiner = random_pose_model("refiner", seed=1, backbone_str=backbone)
         elif model == "default":
             from ..models.embedded import load_default_model
             coarse, refiner = load_default_model(device=device)

@@ -151,19 +151,26 @@ def build_network_inputs(images: torch.Tensor, K: torch.Tensor, TCO: torch.Tenso
     V = layout.n_views
     labels_mv = [label for label in labels for _ in range(V)]
     outputs = ("rgb",) + (("normals",) if layout.render_normals else ()) + (("depth",) if layout.render_depth else ())
-    rendered = renderer.render(labels_mv, TCV_O.reshape(B * V, 4, 4), KV_crop.reshape(B * V, 3, 3),
-                               resolution=crop_hw, outputs=outputs)
-    # One output tensor, each part copied into its channels (no concatenations, one dtype conversion).
+    # One output tensor; the renderer writes RGB and normals straight into its channels when they form
+    # a [B·V, 3, h, w] view (one object, or one view), else each part is copied in (one conversion).
     n_obs = images_crop.shape[1]
     x = torch.empty((B, n_obs + V * layout.channels_per_view, *crop_hw), dtype=x_dtype, device=images_crop.device,
                     memory_format=torch.channels_last if channels_last else torch.contiguous_format)
     views = x[:, n_obs:].unflatten(1, (V, layout.channels_per_view))          # [B, V, c, h, w] view of x
-    views[:, :, 0:3].copy_(rendered.rgb.unflatten(0, (B, V)))
-    c = 3
-    if layout.render_normals:
-        views[:, :, c:c + 3].copy_(rendered.normals.unflatten(0, (B, V)))
-        c += 3
+    direct = {}
+    if B == 1 or V == 1:
+        flat = views[0] if B == 1 else views[:, 0]                           # [B·V, c, h, w] view of x
+        direct["rgb"] = flat[:, 0:3]
+        if layout.render_normals:
+            direct["normals"] = flat[:, 3:6]
+    rendered = renderer.render(labels_mv, TCV_O.reshape(B * V, 4, 4), KV_crop.reshape(B * V, 3, 3),
+                               resolution=crop_hw, outputs=outputs, out=direct)
+    if "rgb" not in direct:
+        views[:, :, 0:3].copy_(rendered.rgb.unflatten(0, (B, V)))
+        if layout.render_normals:
+            views[:, :, 3:6].copy_(rendered.normals.unflatten(0, (B, V)))
     if layout.render_depth:
+        c = 6 if layout.render_normals else 3
         depth = normalize_depth(rendered.depth, tCR[:, 2].repeat_interleave(V), layout.depth_normalization)
         views[:, :, c:c + 1].copy_(depth.unflatten(0, (B, V)))
     if layout.input_depth:

@@ -100,7 +100,7 @@ class Renderer:
     # ------------------------------------------------------------------ rendering
     def render(self, labels: Sequence[str], TCO: torch.Tensor, K: torch.Tensor,
                resolution: tuple[int, int] = (240, 320),
-               outputs: Sequence[str] = OUTPUTS) -> RenderOutput:
+               outputs: Sequence[str] = OUTPUTS, out: dict[str, torch.Tensor] | None = None) -> RenderOutput:
         """Render view b of mesh ``labels[b]`` at pose ``TCO[b]`` with intrinsics ``K[b]``.
 
         Args:
@@ -109,6 +109,8 @@ class Renderer:
             K: [B, 3, 3] pinhole intrinsics in pixels of the (H, W) output.
             resolution: (H, W).
             outputs: any of "rgb", "normals", "depth"; depth alone uses a cheaper shader.
+            out: optional destinations {output name: [B, C, H, W] tensor of any dtype, strides and device},
+                e.g. the channels of a network input, filled in place (no intermediate float32 images).
 
         Returns:
             :class:`RenderOutput` on the device of ``TCO`` (None for outputs not asked for). Parts of a
@@ -125,7 +127,14 @@ class Renderer:
         if unknown:
             raise ValueError(f"unknown object label(s) {unknown}; the renderer has {self.labels}")
         batch = len(labels)
-        result = {name: torch.empty((batch, 1 if name == "depth" else 3, height, width), dtype=torch.float32)
+        out = dict(out or {})
+        for name, t in out.items():
+            expected = (batch, 1 if name == "depth" else 3, height, width)
+            if name not in outputs or tuple(t.shape) != expected:
+                raise ValueError(f"out[{name!r}] must be one of the outputs asked for, shaped {expected}, "
+                                 f"got {tuple(t.shape)}")
+        result = {name: out[name] if name in out else
+                  torch.empty((batch, 1 if name == "depth" else 3, height, width), dtype=torch.float32)
                   for name in outputs}
         views_per_chunk = max(1, min(self._context.max_viewport_height // height,
                                      self._context.max_texture_size // height,
@@ -143,7 +152,7 @@ class Renderer:
             if name in result:
                 result[name].div_(255.0)  # uint8 / 255 like the official renderer
         if TCO.device.type != "cpu":
-            result = {name: t.to(TCO.device) for name, t in result.items()}
+            result = {name: t if name in out else t.to(TCO.device) for name, t in result.items()}
         return RenderOutput(rgb=result.get("rgb"), normals=result.get("normals"), depth=result.get("depth"))
 
     def render_depth(self, labels: Sequence[str], TCO: torch.Tensor, K: torch.Tensor,
