@@ -63,7 +63,7 @@ def test_missing_embedded_model_falls_back_to_random(monkeypatch, tmp_path):
     from megapose_core.models import embedded
     monkeypatch.setattr(embedded, "embedded_run_dirs", lambda: (tmp_path / "c", tmp_path / "r"))
     model, notice = demo.resolve_model("default")
-    assert model == "random" and "NOTICE" in notice and "not installed" in notice
+    assert model == "random:resnet18_width=0.25" and "NOTICE" in notice and "not installed" in notice
     assert demo.resolve_model("megapose-1.0-RGB") == ("megapose-1.0-RGB", None)
     for d in ("c", "r"):
         (tmp_path / d).mkdir()

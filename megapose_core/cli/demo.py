@@ -31,8 +31,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="megapose-demo", description=__doc__.splitlines()[0].strip("`"))
     p.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})")
     p.add_argument("--model", default="default",
-                   help="'default' (the embedded model; 'random' with a notice while it is not installed), "
-                        "'random' (random weights, smoke test) or an official name with --models-dir")
+                   help="'default' (the embedded model; while it is not installed, random weights of the small "
+                        "architecture, with a notice), 'random' / 'random:<backbone>' (random weights, smoke test) or "
+                        "an official name with --models-dir")
     p.add_argument("--models-dir", default=None, help="folder of the official megapose-1.0-* run folders")
     p.add_argument("--coarse-run-dir", default=None, help="own coarse training run (with --refiner-run-dir)")
     p.add_argument("--refiner-run-dir", default=None, help="own refiner training run (with --coarse-run-dir)")
@@ -49,16 +50,20 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+SMALL_RANDOM_MODEL = "random:resnet18_width=0.25"
+
+
 def resolve_model(model: str) -> tuple[str, str | None]:
-    """(model to run, notice or None): 'default' becomes 'random' while the embedded model is missing."""
+    """(model to run, notice or None): 'default' becomes SMALL_RANDOM_MODEL while the embedded model is missing."""
     if model != "default":
         return model, None
     from megapose_core.models.embedded import embedded_run_dirs
     missing = [d for d in embedded_run_dirs() if not (d / "checkpoint.pth.tar").is_file()]
     if not missing:
         return model, None
-    return "random", ("NOTICE: the embedded default model is not installed in this build (it is still being "
-                      "trained); running with model='random' (random weights, tracks kept whatever their "
+    return SMALL_RANDOM_MODEL, ("NOTICE: the embedded default model is not installed in this build (it is still "
+                      f"being trained); running with model='{SMALL_RANDOM_MODEL}' (random weights of the small "
+                      "default architecture, tracks kept whatever their "
                       "score): the poses below are NOT meaningful, only the pipeline is. Use --model with an "
                       "official model or --coarse-run-dir/--refiner-run-dir for real poses.")
 
@@ -122,7 +127,7 @@ def run(args) -> int:
               "refiner_run_dir": args.refiner_run_dir, "labels": labels, "so3_grid_size": args.so3_grid_size,
               "n_refiner_iterations": args.n_refiner_iterations, "device": args.device, "dtype": args.dtype,
               "num_threads": args.num_threads, "reliable_qos": True, "diagnostics_period_s": 0.5}
-    if model == "random":  # random weights give meaningless scores: keep the tracks instead of re-estimating
+    if model.startswith("random"):  # random weights give meaningless scores: keep the tracks instead of re-estimating
         params.update(score_threshold=0.0, reinit_iou_threshold=0.0)
     print(f"megapose-demo: {n_frames} frames of the bundled example, objects {', '.join(labels)}, "
           f"model {model if not own_runs else 'from run folders'}, ROS domain {domain} (loopback)", flush=True)
@@ -208,7 +213,7 @@ def run(args) -> int:
           f"{summary['median_translation_error_mm']} mm, {summary['median_rotation_error_deg']} deg; first frame "
           f"(full estimate) {summary['first_frame_s']} s, then {summary['track_hz']} Hz "
           f"({summary['estimate_steps']} estimate / {summary['track_steps']} track steps)"
-          + (" [random weights: errors are not meaningful]" if model == "random" else ""))
+          + (" [random weights: errors are not meaningful]" if model.startswith("random") else ""))
     print(f"wrote {out / 'poses.json'}" + (f" and {n_overlays} overlays" if n_overlays else ""))
     return 0 if len(records) == n_frames and code == 0 else 1
 
