@@ -183,3 +183,15 @@ def test_track_score_read_from_the_refiner_input_equals_a_separate_scoring(scene
         assert f.timings["scoring"] == 0.0 and o.timings["scoring"] > 0
     # Scores of random networks differ between the two poses: the test could tell them apart.
     assert not torch.allclose(logits_input, logits_refined, atol=1e-4)
+
+
+def test_random_model_of_a_named_backbone(lmo_dir):
+    """model='random:<backbone>' builds random networks of that backbone (for timing small networks)."""
+    est = PoseEstimator.create(lmo_dir / "models", labels=["obj_000005"], model="random:resnet18_width=0.25",
+                               dtype="fp32")
+    assert est.coarse_model.backbone_str == est.refiner_model.backbone_str == "resnet18_width=0.25"
+    assert est.coarse_model.n_input_channels == 9 and est.refiner_model.n_input_channels == 27
+    assert est.scorer_reads_refiner_input
+    from megapose_core.models.config import ConfigError
+    with pytest.raises(ConfigError, match="width"):
+        PoseEstimator.create(lmo_dir / "models", labels=["obj_000005"], model="random:resnet18_width=0.3")
