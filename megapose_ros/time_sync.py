@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import bisect
 import threading
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
@@ -58,7 +59,7 @@ class ApproximateTimeSync:
     def __init__(self, streams: Sequence[str], tolerance_s: float, queue_size: int = 10,
                  stamp_of: Callable[[Any], int] = stamp_ns, optional: Sequence[str] = (),
                  optional_timeout_s: float = 0.0, optional_wall_timeout_s: float | None = None,
-                 clock: Callable[[], float] | None = None):
+                 clock: Callable[[], float] = time.monotonic):
         streams = list(streams)
         if not 2 <= len(streams) <= 4 or len(set(streams)) != len(streams):
             raise ValueError(f"need 2-4 distinct stream names, got {streams}")
@@ -80,14 +81,11 @@ class ApproximateTimeSync:
             raise ValueError(f"optional_wall_timeout_s must be >= 0 or None, got {optional_wall_timeout_s}")
         self.optional_wall_timeout_s = optional_wall_timeout_s
         self.optional_wall_enabled = True
-        if clock is None:
-            import time
-            clock = time.monotonic
         self._clock = clock
-        self._arrival: dict[int, float] = {}  # pivot stamp -> wall time of its arrival
         self._newest = -1  # newest stamp accepted on any stream: the "stream time" of the optional timeout
         self._stamp_of = stamp_of
-        self._queues: dict[str, list[tuple[int, Any]]] = {s: [] for s in streams}  # sorted by stamp
+        # Sorted by stamp: (stamp, message, clock time of its arrival).
+        self._queues: dict[str, list[tuple[int, Any, float]]] = {s: [] for s in streams}
         self._consumed: dict[str, int] = {}  # stream -> stamp of the newest message used or superseded
         self._lock = threading.Lock()
         self.stats = SyncStats()
@@ -109,7 +107,6 @@ class ApproximateTimeSync:
                 self._drop(s, len(q), "superseded")
                 q.clear()
             self._consumed.clear()
-            self._arrival.clear()
             self._newest = -1
 
     def push(self, stream: str, msg: Any) -> dict[str, Any] | None:
@@ -125,20 +122,15 @@ class ApproximateTimeSync:
                 return None
             self._newest = max(self._newest, t)
             q = self._queues[stream]
-            if stream == self.streams[0] and self.optional_wall_timeout_s is not None:
-                self._arrival.setdefault(t, self._clock())
             i = bisect.bisect_left(q, t, key=lambda e: e[0])
             if i < len(q) and q[i][0] == t:
-                q[i] = (t, msg)
+                q[i] = (t, msg, q[i][2])   # a duplicate keeps the first arrival time
                 self._drop(stream, 1, "duplicate")
             else:
-                q.insert(i, (t, msg))
+                q.insert(i, (t, msg, self._clock()))
             if len(q) > self.queue_size:
                 del q[0]
                 self._drop(stream, 1, "overflow")
-            if len(self._arrival) > self.queue_size:   # bounded: only the queued pivot messages
-                queued = {e[0] for e in self._queues[self.streams[0]]}
-                self._arrival = {s_: a for s_, a in self._arrival.items() if s_ in queued}
             return self._match()
 
     def poll(self) -> dict[str, Any] | None:
@@ -151,9 +143,8 @@ class ApproximateTimeSync:
     def _wall_rule_on(self) -> bool:
         return self.optional_wall_timeout_s is not None and self.optional_wall_enabled
 
-    def _waited_long_enough(self, t: int) -> bool:
-        arrived = self._arrival.get(t)
-        return arrived is not None and self._clock() - arrived >= self.optional_wall_timeout_s
+    def _waited_long_enough(self, arrived: float) -> bool:
+        return self._clock() - arrived >= self.optional_wall_timeout_s
 
     def _nearest(self, stream: str, t: int) -> int | None:
         """Index of the message of `stream` nearest to stamp t if within tolerance, else None."""
@@ -174,7 +165,7 @@ class ApproximateTimeSync:
             if self._wall_rule_on():
                 # Only the newest frame: its missing messages are on their way (or it waits out the wall
                 # timeout for the optional ones); an older frame would only add latency.
-                if missing and not (missing <= self.optional and self._waited_long_enough(t)):
+                if missing and not (missing <= self.optional and self._waited_long_enough(pq[k][2])):
                     return None
             elif missing and not (missing <= self.optional and self._newest - t > self.optional_wait_ns):
                 continue
@@ -194,7 +185,5 @@ class ApproximateTimeSync:
                 del q[: j + 1]
             self.stats.matched += 1
             self.stats.partial += int(bool(missing))
-            if self._arrival:
-                self._arrival = {s_: a for s_, a in self._arrival.items() if s_ > t}
             return out
         return None

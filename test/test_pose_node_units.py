@@ -305,4 +305,4 @@ def test_optional_wall_timeout_releases_a_frame_without_waiting_for_the_next_one
     assert sync().poll() is None
     for k in range(100):
         s.push("image", msg(100 + 33 * k))
-    assert len(s._arrival) <= s.queue_size + 1
+    assert s.pending()["image"] <= s.queue_size
