@@ -147,14 +147,16 @@ class PoseNetwork(nn.Module):
         self.to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
         return self
 
-    def set_pose_output_scale(self, scale: Optional[Sequence[float]]) -> "PoseNetwork":
+    def set_pose_output_scale(self, scale: Optional[Sequence[float]],
+                              keep_outputs: bool = False) -> "PoseNetwork":
         """Multiply the 9 pose outputs by ``scale`` [9] (training only; None = official forward).
 
         The official outputs vx, vy are pixels of the crop (tens of px for a centimetre), while the other
         outputs are O(1): with Adam, whose steps are ~lr per weight, a head that must reach tens learns
         that part slowly. Scaling those outputs is a change of variables of the head only;
         :meth:`folded` gives the equivalent plain network (head rows and bias multiplied), which is
-        what checkpoints store.
+        what checkpoints store. ``keep_outputs=True`` divides the head rows by the scale first, so that
+        the network's outputs stay what they were (the inverse of :meth:`folded`).
         """
         if scale is None:
             self.pose_output_scale = None
@@ -165,6 +167,11 @@ class PoseNetwork(nn.Module):
         if t.shape != (POSE_DIM,) or not bool(torch.isfinite(t).all()) or bool((t <= 0).any()):
             raise ValueError(f"pose output scale must be {POSE_DIM} positive numbers, got {scale!r}")
         self.pose_output_scale = t.to(self.pose_fc.weight.device)
+        if keep_outputs:
+            with torch.no_grad():
+                s = self.pose_output_scale.to(self.pose_fc.weight.dtype)
+                self.pose_fc.weight.div_(s[:, None])
+                self.pose_fc.bias.div_(s)
         return self
 
     def folded(self) -> "PoseNetwork":

@@ -261,10 +261,11 @@ class TrainingResult:
 def save_checkpoint(model: torch.nn.Module, run_dir: Path, config: PoseModelConfig, epoch: int, dtype: str) -> None:
     """config.yaml + checkpoint.pth.tar (official format), weights cast to ``dtype`` (float16 halves the file)."""
     net = unwrap(model)
-    if getattr(net, "pose_output_scale", None) is not None:
-        net = net.folded()   # the official head form: loaders need not know the training scale
+    folded = getattr(net, "pose_output_scale", None) is not None
+    if folded:
+        net = net.folded()   # a copy in the official head form: loaders need not know the training scale
     if dtype == "float16":
-        net = copy.deepcopy(net).half()
+        net = (net if folded else copy.deepcopy(net)).half()
     save_run_dir(net, run_dir, config, epoch=epoch)
 
 

@@ -191,10 +191,7 @@ def train_refiner(data: BopTrainingData, recipe: RefinerRecipe, opts: LoopOption
     if recipe.vxvy_scale != 1.0:
         scale = [1.0] * 9
         scale[6] = scale[7] = float(recipe.vxvy_scale)
-        model.set_pose_output_scale(scale)
-        with torch.no_grad():   # keep the initial update as it was (identity head: no shift)
-            model.pose_fc.weight[6:8] /= recipe.vxvy_scale
-            model.pose_fc.bias[6:8] /= recipe.vxvy_scale
+        model.set_pose_output_scale(scale, keep_outputs=True)   # the initial update stays the identity
     layout = layout_of(model)
     batches = lambda restart: batch_iterator(data, opts.batch_size, seed=opts.seed, rank=ctx.rank, restart=restart,
                                              workers=workers)
