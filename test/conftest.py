@@ -47,3 +47,13 @@ def golden():
         return cache[name]
 
     return load
+
+
+@pytest.fixture(scope="session")
+def small_runs(tmp_path_factory):
+    """(coarse, refiner) run folders of random ResNet-18 networks (official layout), for node and demo tests."""
+    from megapose_core.models import random_pose_model, save_run_dir
+    root = tmp_path_factory.mktemp("runs")
+    save_run_dir(random_pose_model("coarse", seed=1, backbone_str="vanilla_resnet18"), root / "coarse")
+    save_run_dir(random_pose_model("refiner", seed=2, backbone_str="vanilla_resnet18"), root / "refiner")
+    return root / "coarse", root / "refiner"

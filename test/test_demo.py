@@ -12,15 +12,6 @@ import ros_helpers
 from ros_helpers import REPO
 
 
-@pytest.fixture(scope="module")
-def small_runs(tmp_path_factory):
-    from megapose_core.models import random_pose_model, save_run_dir
-    root = tmp_path_factory.mktemp("demo_runs")
-    save_run_dir(random_pose_model("coarse", seed=1, backbone_str="vanilla_resnet18"), root / "coarse")
-    save_run_dir(random_pose_model("refiner", seed=2, backbone_str="vanilla_resnet18"), root / "refiner")
-    return root / "coarse", root / "refiner"
-
-
 @pytest.mark.timeout(240)
 def test_demo_writes_poses_and_overlays(small_runs, tmp_path):
     out = tmp_path / "demo_out"

@@ -54,15 +54,6 @@ def lmo_frames(lmo_dir, n):
     return frames
 
 
-@pytest.fixture(scope="module")
-def small_runs(tmp_path_factory):
-    from megapose_core.models import random_pose_model, save_run_dir
-    root = tmp_path_factory.mktemp("runs")
-    save_run_dir(random_pose_model("coarse", seed=1, backbone_str="vanilla_resnet18"), root / "coarse")
-    save_run_dir(random_pose_model("refiner", seed=2, backbone_str="vanilla_resnet18"), root / "refiner")
-    return root / "coarse", root / "refiner"
-
-
 def node_params(meshes_dir, runs, **extra):
     return {"meshes_dir": str(meshes_dir), "coarse_run_dir": str(runs[0]), "refiner_run_dir": str(runs[1]),
             "mode": "track", "use_depth": True, "reliable_qos": True, "so3_grid_size": 72,
