@@ -39,7 +39,7 @@ from ..inference.stages import layout_of
 from ..models import config_from_dict, create_pose_model
 from .bop_samples import BopTrainingData, TrainingBatch, batch_iterator
 from .distributed import (train_and_report, DistContext, LoopOptions, StepContext, TrainingResult, add_common_arguments,
-                          cleanup_distributed, init_distributed, loop_options_from_args, process_renderer,
+                          init_distributed, loop_options_from_args, process_renderer,
                           train_loop)
 from .losses import coarse_loss
 from .perturbation import (DEFAULT_EULER_DEG_STD, DEFAULT_TRANS_STD, N_COARSE_HYPOTHESES, P_FORCE_POSITIVE,

@@ -42,7 +42,7 @@ from ..models import config_from_dict, create_pose_model
 from .augmentation import AugmentationConfig
 from .bop_samples import BopTrainingData, SurfacePoints, TrainingBatch, batch_iterator, possible_gt
 from .distributed import (train_and_report, DistContext, LoopOptions, StepContext, TrainingResult, add_common_arguments,
-                          cleanup_distributed, init_distributed, loop_options_from_args, process_renderer,
+                          init_distributed, loop_options_from_args, process_renderer,
                           train_loop)
 from .losses import pose_errors, refiner_loss
 from .perturbation import DEFAULT_EULER_DEG_STD, DEFAULT_TRANS_STD, perturb_poses
