@@ -177,12 +177,8 @@ def _refine(model, scorer, obs, image_ids, TCO, labels, mesh_db, renderer, n_ite
     if layout.input_depth and not obs.has_depth:
         raise ValueError("this refiner needs depth (RGB-D model): give a depth image")
     images = obs.images if layout.input_depth else obs.images[:, :3]
-    n_scorer_channels = None
-    logits = None
-    if scorer is not None:
-        scorer_layout = layout_of(scorer)
-        n_scorer_channels = (4 if scorer_layout.input_depth else 3) + scorer_layout.channels_per_view
-        logits = torch.empty(TCO.shape[0], dtype=torch.float32)
+    n_scorer_channels = layout_of(scorer).n_channels if scorer is not None else None
+    logits = torch.empty(TCO.shape[0], dtype=torch.float32) if scorer is not None else None
     history = [TCO.clone()]
     current = TCO.clone()
     for iteration in range(n_iterations):
