@@ -13,8 +13,9 @@ CPU speed: :meth:`PoseNetwork.configure_inference` switches on bf16 autocast and
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
-from typing import Sequence, Dict, Optional
+from typing import Dict, Optional, Sequence
 
 import torch
 from torch import nn
@@ -58,7 +59,7 @@ def make_backbone(backbone_str: str, n_inputs: int) -> nn.Module:
             width = float(backbone_str.split("=", 1)[1])
         except ValueError:
             raise ConfigError(f"bad width in backbone_str {backbone_str!r}") from None
-        if not (0 < width <= 4) or int(64 * width) < 1 or 64 * width != int(64 * width):
+        if not 0 < width <= 4 or 64 * width != int(64 * width):
             raise ConfigError(f"width in {backbone_str!r} must make 64·W a positive integer (e.g. 0.25, 0.5, 1)")
         return WideResNet18(n_inputs=n_inputs, width=width)
     raise ConfigError(
@@ -132,9 +133,9 @@ class PoseNetwork(nn.Module):
         ``cast_weights=True`` (with an ``autocast_dtype``) stores the weights in that dtype and casts the
         input once instead: no per-layer casts, which on a small network at batch 1 are ~40 % of the CPU
         time (batch-norm then also runs in that dtype). Casting rounds the weights: a later call without
-        it keeps the rounded values (reload the model to get the float32 weights back). ``channels_last=True`` converts the weights (and
-        each input) to NHWC, usually faster with oneDNN on CPU. ``torch.compile`` is optional and can
-        wrap the configured module.
+        it keeps the rounded values (reload the model to get the float32 weights back).
+        ``channels_last=True`` converts the weights (and each input) to NHWC, usually faster with oneDNN
+        on CPU. ``torch.compile`` is optional and can wrap the configured module.
         """
         if autocast_dtype not in (None, torch.bfloat16, torch.float16):
             raise ValueError(f"autocast_dtype must be None, bfloat16 or float16, got {autocast_dtype}")
@@ -176,7 +177,6 @@ class PoseNetwork(nn.Module):
 
     def folded(self) -> "PoseNetwork":
         """A copy whose pose head includes :attr:`pose_output_scale` (the same forward, official form)."""
-        import copy
         net = copy.deepcopy(self)
         if net.pose_output_scale is not None:
             with torch.no_grad():
