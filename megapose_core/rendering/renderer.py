@@ -127,15 +127,14 @@ class Renderer:
         if unknown:
             raise ValueError(f"unknown object label(s) {unknown}; the renderer has {self.labels}")
         batch = len(labels)
+        shapes = {name: (batch, 1 if name == "depth" else 3, height, width) for name in outputs}
         out = dict(out or {})
         for name, t in out.items():
-            expected = (batch, 1 if name == "depth" else 3, height, width)
-            if name not in outputs or tuple(t.shape) != expected:
-                raise ValueError(f"out[{name!r}] must be one of the outputs asked for, shaped {expected}, "
-                                 f"got {tuple(t.shape)}")
-        result = {name: out[name] if name in out else
-                  torch.empty((batch, 1 if name == "depth" else 3, height, width), dtype=torch.float32)
-                  for name in outputs}
+            if name not in shapes or tuple(t.shape) != shapes[name]:
+                raise ValueError(f"out[{name!r}] must be one of the outputs asked for, shaped "
+                                 f"{shapes.get(name)}, got {tuple(t.shape)}")
+        result = {name: out[name] if name in out else torch.empty(shape, dtype=torch.float32)
+                  for name, shape in shapes.items()}
         views_per_chunk = max(1, min(self._context.max_viewport_height // height,
                                      self._context.max_texture_size // height,
                                      self._max_atlas_pixels // (height * width)))
