@@ -23,6 +23,7 @@ N_ATTACHMENTS = 7
 ATTACHMENTS = tuple(GL.GL_COLOR_ATTACHMENT0 + i for i in range(N_ATTACHMENTS))
 DRAW_ALL = ATTACHMENTS
 DRAW_DEPTH_ONLY = (GL.GL_NONE,) * DEPTH + (ATTACHMENTS[DEPTH],)
+DRAW_COLORS_ONLY = ATTACHMENTS[:DEPTH] + (GL.GL_NONE,)  # no metric-z store per fragment when not asked
 
 
 class AtlasFramebuffer:
@@ -62,10 +63,13 @@ class AtlasFramebuffer:
         self._planes = [np.zeros(width * height, np.float32 if i == DEPTH else np.uint8)
                         for i in range(N_ATTACHMENTS)]
 
-    def begin(self, width: int, rows: int, depth_only: bool) -> None:
-        """Bind and clear the used (width, rows) corner (background 0 everywhere)."""
+    def begin(self, width: int, rows: int, draw_depth: bool = True, draw_colors: bool = True) -> None:
+        """Bind and clear the used (width, rows) corner (background 0 everywhere); the fragments write the
+        RGB + normals attachments with ``draw_colors`` and the metric-z one with ``draw_depth``."""
+        if not (draw_depth or draw_colors):
+            raise ValueError("nothing to draw: draw_depth and draw_colors are both False")
         GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, self.fbo)
-        draw = DRAW_DEPTH_ONLY if depth_only else DRAW_ALL
+        draw = DRAW_ALL if draw_depth and draw_colors else (DRAW_COLORS_ONLY if draw_colors else DRAW_DEPTH_ONLY)
         GL.glDrawBuffers(len(draw), draw)
         GL.glEnable(GL.GL_SCISSOR_TEST)
         GL.glScissor(0, 0, width, rows)

@@ -147,9 +147,6 @@ class Renderer:
                                        height, width, {name: t[start:stop] for name, t in result.items()})
             finally:
                 self._context.release()
-        for name in ("rgb", "normals"):
-            if name in result:
-                result[name].div_(255.0)  # uint8 / 255 like the official renderer
         if TCO.device.type != "cpu":
             result = {name: t if name in out else t.to(TCO.device) for name, t in result.items()}
         return RenderOutput(rgb=result.get("rgb"), normals=result.get("normals"), depth=result.get("depth"))
@@ -170,7 +167,7 @@ class Renderer:
 
         fb = self._framebuffer
         fb.ensure_size(width, rows)
-        fb.begin(width, rows, depth_only)
+        fb.begin(width, rows, draw_depth="depth" in out, draw_colors=not depth_only)
         GL.glEnable(GL.GL_DEPTH_TEST)
         GL.glDepthFunc(GL.GL_LESS)
         GL.glDisable(GL.GL_BLEND)
@@ -207,7 +204,8 @@ class Renderer:
         for name, planes in (("rgb", RGB_PLANES), ("normals", NORMAL_PLANES)):
             if name in out:
                 for channel, index in enumerate(planes):
-                    out[name][:, channel].copy_(torch.from_numpy(fb.read(index, width, rows)).view(n, height, width))
+                    plane = torch.from_numpy(fb.read(index, width, rows)).view(n, height, width)
+                    torch.div(plane, 255.0, out=out[name][:, channel])
         if "depth" in out:
             out["depth"].copy_(torch.from_numpy(fb.read(DEPTH, width, rows)).view(n, 1, height, width))
 
