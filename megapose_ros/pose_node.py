@@ -43,6 +43,7 @@ from std_srvs.srv import Trigger
 from vision_msgs.msg import Detection2DArray, Detection3DArray
 from visualization_msgs.msg import MarkerArray
 
+from megapose_core.openmp_env import prefer_short_openmp_spin
 from megapose_ros.flow import KeyedThrottle, LatestSlot, RateMeter
 from megapose_ros.overlay import draw_overlay
 from megapose_ros.time_sync import ApproximateTimeSync, stamp_ns
@@ -523,6 +524,7 @@ def main(args: list[str] | None = None) -> None:
     """Console entry point: `run`, then leave without the interpreter's finalisation, which takes about 1 s
     once torch is loaded and would wait on nothing useful (a worker still inside an estimator call is
     abandoned): SIGINT/SIGTERM end the process within 2 s."""
+    prefer_short_openmp_spin()  # before the worker imports torch (see megapose_core.openmp_env)
     code = run(args)
     sys.stdout.flush()
     sys.stderr.flush()

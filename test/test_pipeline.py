@@ -195,3 +195,24 @@ def test_random_model_of_a_named_backbone(lmo_dir):
     from megapose_core.models.config import ConfigError
     with pytest.raises(ConfigError, match="width"):
         PoseEstimator.create(lmo_dir / "models", labels=["obj_000005"], model="random:resnet18_width=0.3")
+
+
+def test_short_openmp_spin_is_set_before_torch_and_never_over_a_users_choice():
+    import os
+    import subprocess
+    import sys
+
+    from megapose_core.openmp_env import SHORT_SPIN_COUNT, prefer_short_openmp_spin
+    env = {}
+    assert prefer_short_openmp_spin(env) and env == {"GOMP_SPINCOUNT": str(SHORT_SPIN_COUNT)}
+    for users in ({"GOMP_SPINCOUNT": "300000"}, {"OMP_WAIT_POLICY": "ACTIVE"}):
+        env = dict(users)
+        assert not prefer_short_openmp_spin(env) and env == users
+    # In a process: set when torch is not loaded yet, refused (False, unchanged) once it is.
+    code = ("import os, sys; from megapose_core.openmp_env import prefer_short_openmp_spin as p; "
+            "first = p(); v = os.environ.get('GOMP_SPINCOUNT'); del os.environ['GOMP_SPINCOUNT']; "
+            "import torch; print(first, v, p(), os.environ.get('GOMP_SPINCOUNT'))")
+    clean = {k: v for k, v in os.environ.items() if k not in ("GOMP_SPINCOUNT", "OMP_WAIT_POLICY")}
+    out = subprocess.run([sys.executable, "-c", code], env=clean, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["True", str(SHORT_SPIN_COUNT), "False", "None"]

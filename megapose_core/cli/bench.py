@@ -10,6 +10,8 @@ import importlib
 import json
 import sys
 
+from megapose_core.openmp_env import prefer_short_openmp_spin
+
 BENCHMARKS = {
     "render": "megapose_core.benchmarks.render",
     "eval_score": "megapose_core.benchmarks.eval_score",
@@ -20,6 +22,7 @@ BENCHMARKS = {
 
 
 def main(argv: list[str] | None = None) -> int:
+    prefer_short_openmp_spin()  # before torch loads (see megapose_core.openmp_env); the node sets its own
     parser = argparse.ArgumentParser(prog="megapose-bench", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="benchmark", required=True)
     modules = {}

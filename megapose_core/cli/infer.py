@@ -18,6 +18,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..openmp_env import prefer_short_openmp_spin
+
 
 def read_example(example_dir: Path, use_depth: bool):
     """(rgb [H, W, 3] uint8, depth [H, W] metres or None, K [3, 3], detections list)."""
@@ -53,6 +55,7 @@ def pose_to_official(TCO: np.ndarray) -> list:
 
 
 def main(argv: list[str] | None = None) -> int:
+    prefer_short_openmp_spin()  # before torch loads (see megapose_core.openmp_env)
     parser = argparse.ArgumentParser(prog="megapose-infer", description=__doc__.splitlines()[0])
     parser.add_argument("example_dir", type=Path)
     parser.add_argument("--model", default="default",
