@@ -100,3 +100,65 @@ class KeyedThrottle:
         """How many calls for `key` were refused since the last allowed one (and reset that count)."""
         with self._lock:
             return self.suppressed.pop(key, 0)
+
+
+class StaleFrameGate:
+    """Whether the worker should skip a frame that has waited too long and take the next one instead.
+
+    A worker that is about as fast as the camera falls behind by a little on each slow frame and then
+    serves every frame late, by up to a frame period (the newest-only mailbox bounds the lag, it does not
+    cut it). Skipping a frame that has waited more than `max_wait_periods` input periods resets the lag:
+    the next frame arrives soon and is served fresh. A skip costs throughput, so it is allowed only while
+    the recent processing time is below `max_processing_periods` input periods and the previous frame was
+    not skipped (the worker then still serves at least 2 of 3 frames), and never for a frame the caller
+    says must be kept (one with detections).
+
+    Times in seconds, from the caller's clock: `arrived(t)` for every input frame (the period is the median
+    of the last `window` arrival intervals), `processed(seconds)` after each frame (exponential average).
+    """
+
+    def __init__(self, max_wait_periods: float = 0.5, max_processing_periods: float = 1.2, window: int = 15,
+                 smoothing: float = 0.2, min_samples: int = 5):
+        self.max_wait_periods = float(max_wait_periods)
+        self.max_processing_periods = float(max_processing_periods)
+        self._smoothing = float(smoothing)
+        self._min_samples = int(min_samples)
+        self._intervals: deque[float] = deque(maxlen=int(window))
+        self._last_arrival: float | None = None
+        self._processing_s: float | None = None
+        self._n_processed = 0
+        self._skipped_last = False
+        self._lock = threading.Lock()
+        self.skipped = 0
+
+    def arrived(self, t: float) -> None:
+        with self._lock:
+            if self._last_arrival is not None and t > self._last_arrival:
+                self._intervals.append(t - self._last_arrival)
+            self._last_arrival = t
+
+    def processed(self, seconds: float) -> None:
+        with self._lock:
+            self._n_processed += 1
+            s = float(seconds)
+            self._processing_s = s if self._processing_s is None else (
+                self._processing_s + self._smoothing * (s - self._processing_s))
+
+    def period_s(self) -> float | None:
+        """Median input period (s), or None before `min_samples` intervals."""
+        with self._lock:
+            if len(self._intervals) < self._min_samples:
+                return None
+            return sorted(self._intervals)[len(self._intervals) // 2]
+
+    def should_skip(self, waited_s: float, keep: bool = False) -> bool:
+        """True to skip a frame that has waited `waited_s` since it arrived (counted in `skipped`)."""
+        period = self.period_s()
+        with self._lock:
+            skip = (not keep and not self._skipped_last and period is not None
+                    and self._n_processed >= self._min_samples
+                    and waited_s > self.max_wait_periods * period
+                    and self._processing_s < self.max_processing_periods * period)
+            self._skipped_last = skip
+            self.skipped += int(skip)
+            return skip

@@ -44,7 +44,7 @@ from vision_msgs.msg import Detection2DArray, Detection3DArray
 from visualization_msgs.msg import MarkerArray
 
 from megapose_core.openmp_env import prefer_short_openmp_spin
-from megapose_ros.flow import KeyedThrottle, LatestSlot, RateMeter
+from megapose_ros.flow import KeyedThrottle, LatestSlot, RateMeter, StaleFrameGate
 from megapose_ros.overlay import draw_overlay
 from megapose_ros.time_sync import ApproximateTimeSync, stamp_ns
 from megapose_ros.tracking import PoseTracker
@@ -102,6 +102,11 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
                                   "(wall clock) for them, instead of until the next frame arrives (lower latency "
                                   "with a live camera; detections arriving later are dropped as late). "
                                   "Negative: off (stamp time only, as for a replayed bag)."),
+    "skip_stale_frames": (True, "Mode track, frames without detections: skip a frame that has waited more than "
+                          "half an input period for the worker and serve the next one fresh (lower latency when "
+                          "processing takes about a frame period). Only while processing takes under 1.2 input "
+                          "periods and never twice in a row, so at least 2 of 3 frames are still processed. "
+                          "False: always process the newest frame."),
     "use_depth": (False, "Also subscribe to depth (16UC1 mm or 32FC1 m) and give it to the estimator."),
     "labels": (Parameter.Type.STRING_ARRAY, "Only these labels are estimated (empty or unset = all)."),
     "sync_tolerance_s": (0.01, "Largest stamp difference (s) between the image and the other streams of a set."),
@@ -158,6 +163,7 @@ class PoseNode(Node):
                                                                   and self._detections_optional else None))
         self._sync.optional_wall_enabled = False   # nothing tracked yet: wait for detections
         self._slot = LatestSlot()
+        self._stale_gate = StaleFrameGate() if self.cfg["mode"] == "track" and self.cfg["skip_stale_frames"] else None
         if self.cfg["reliable_qos"]:
             qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         else:
@@ -242,6 +248,8 @@ class PoseNode(Node):
         if stream == "image":
             self._image_rate.tick()
             try:
+                if self._stale_gate is not None:
+                    self._stale_gate.arrived(time.monotonic())
                 with self._lock:
                     self._image_arrival_ns[stamp_ns(msg)] = time.time_ns()
                     while len(self._image_arrival_ns) > 64:
@@ -332,12 +340,34 @@ class PoseNode(Node):
                 self._reset_requested.clear()
                 self._tracker.reset()
                 self.get_logger().info("tracks reset")
+            elif self._skip_stale(frame):
+                continue
+            t0 = time.monotonic()
             try:
                 self._process(frame)
             except Exception as e:  # last line of defence: never let the worker die
                 self._problem("internal", f"{type(e).__name__}: {e}")
+            if self._stale_gate is not None:
+                self._stale_gate.processed(time.monotonic() - t0)
             # The wall-clock rule only serves frames that the tracker can use without detections.
             self._sync.optional_wall_enabled = bool(self._tracker.tracks)
+
+    def _skip_stale(self, frame: dict[str, Any]) -> bool:
+        """True when `frame` (no detections, objects tracked) waited so long that the next one is served
+        instead (see StaleFrameGate and the skip_stale_frames parameter)."""
+        if self._stale_gate is None or "detections" in frame or not self._tracker.tracks:
+            return False
+        try:
+            stamp = stamp_ns(frame["image"])
+        except Exception:
+            return False
+        with self._lock:
+            arrival = self._image_arrival_ns.get(stamp)
+        if arrival is None or not self._stale_gate.should_skip((time.time_ns() - arrival) / 1e9):
+            return False
+        with self._lock:
+            self._image_arrival_ns.pop(stamp, None)
+        return True
 
     def _convert_inputs(self, frame: dict[str, Any]):
         """Messages -> (rgb, K, boxes or None without detections, depth) or None (the problem reported)."""
@@ -448,6 +478,7 @@ class PoseNode(Node):
                 "queue_wait_s": self._queue_wait_s,
                 "frames_processed": self._frames_processed,
                 "frames_dropped_stale": self._slot.dropped,
+                "frames_skipped_stale": self._stale_gate.skipped if self._stale_gate is not None else 0,
                 "messages_dropped_sync": sync.total_dropped(),
                 "sets_matched": sync.matched,
                 "objects": self._n_objects,

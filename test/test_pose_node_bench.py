@@ -26,3 +26,5 @@ def test_node_benchmark_short_run(tmp_path, monkeypatch):
     assert r["estimate_latency_ms"] > 0 and r["node_estimate_steps"] >= 1, r
     assert r["rss_mb"] > 100 and r["rss_mb_ready"] > 100, r
     assert 0 <= r["dropped_frames"] < r["frames_sent"]
+    # skipped stale frames are part of the dropped ones (never more than 1 in 2 in a row: see StaleFrameGate)
+    assert r["skip_stale_frames"] is True and 0 <= r["node_frames_skipped_stale"] <= r["dropped_frames"], r

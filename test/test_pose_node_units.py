@@ -10,7 +10,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from megapose_ros.flow import LatestSlot
+from megapose_ros.flow import LatestSlot, StaleFrameGate
 from megapose_ros.time_sync import ApproximateTimeSync, stamp_ns
 from megapose_ros.tracking import PoseTracker, projected_box
 
@@ -108,6 +108,34 @@ def test_latest_slot_priority():
     slot.put("a")
     slot.put("b")                                           # equal priorities: newest wins, as before
     assert slot.get(timeout=0.01) == "b"
+
+
+# ---------------------------------------------------------------- stale-frame skipping
+def _gate_at(period_s, processing_s, n=8):
+    gate = StaleFrameGate()
+    for i in range(n):
+        gate.arrived(i * period_s)
+        gate.processed(processing_s)
+    return gate
+
+
+def test_stale_frames_are_skipped_once_when_the_worker_keeps_about_up():
+    gate = _gate_at(1 / 30, 0.030)
+    assert gate.period_s() == pytest.approx(1 / 30)
+    assert not gate.should_skip(0.010)             # fresh enough: processed
+    assert gate.should_skip(0.020)                 # over half a period late: the next frame is served instead
+    assert not gate.should_skip(0.030)             # never twice in a row: at least 2 of 3 frames processed
+    assert gate.should_skip(0.020) and gate.skipped == 2
+    assert not gate.should_skip(0.030, keep=True)  # a frame with detections is always processed
+
+
+def test_no_skipping_when_the_worker_is_too_slow_or_before_it_has_measured():
+    assert not _gate_at(1 / 30, 0.045).should_skip(0.030)       # 1.35 periods: skipping would cost the rate
+    assert not _gate_at(1 / 30, 0.030, n=3).should_skip(0.030)  # too few samples of period and processing
+    slow_then_fast = _gate_at(1 / 30, 0.060)
+    for _ in range(10):
+        slow_then_fast.processed(0.025)                         # exponential average follows the new speed
+    assert slow_then_fast.should_skip(0.020)
 
 
 # ---------------------------------------------------------------- tracking without detections

@@ -47,6 +47,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--score-threshold", type=float, default=None,
                         help="the node's score_threshold (default: the node's own; 'random' weights and early "
                              "training runs score everything low, so time them with 0)")
+    parser.add_argument("--no-skip-stale-frames", action="store_true",
+                        help="the node's skip_stale_frames off (always process the newest frame)")
     parser.add_argument("--reliable", action="store_true", help="reliable input QoS (default best effort)")
     parser.add_argument("--builtin-transport", action="store_true",
                         help="Fast DDS built-in transports instead of megapose_ros.client's shared-memory profile")
@@ -93,14 +95,16 @@ def run(args) -> dict:
               "device": args.device, "dtype": args.dtype, "num_threads": args.threads,
               "reliable_qos": bool(args.reliable), "track_without_detections": True,
               "detections_timeout_s": args.detections_timeout_s,
-              "detections_wall_timeout_s": args.detections_wall_timeout_s, "diagnostics_period_s": 0.2}
+              "detections_wall_timeout_s": args.detections_wall_timeout_s, "diagnostics_period_s": 0.2,
+              "skip_stale_frames": not args.no_skip_stale_frames}
     if args.score_threshold is not None:
         params["score_threshold"] = float(args.score_threshold)
     result = {"benchmark": "node", "scene": "bundled", "label": label, "device": args.device,
               "rate_hz": args.rate_hz, "duration_s": duration_s, "qos": "reliable" if args.reliable else "best_effort",
               "detections_every": args.detections_every, "detections_timeout_s": args.detections_timeout_s,
               "detections_wall_timeout_s": args.detections_wall_timeout_s,
-              "so3_grid_size": args.so3_grid_size, "soak": soak, "score_threshold": params.get("score_threshold")}
+              "so3_grid_size": args.so3_grid_size, "soak": soak, "score_threshold": params.get("score_threshold"),
+              "skip_stale_frames": params["skip_stale_frames"]}
 
     local = not args.builtin_transport
     result["transport"] = "builtin" if args.builtin_transport else "shm_profile"
@@ -189,7 +193,7 @@ def run(args) -> dict:
     else:
         result.update(estimate_latency_ms=None, track_hz=0.0, latency_ms_median=None, latency_ms_p90=None,
                       tracked_frames=0)
-    for key in ("estimate_steps", "track_steps", "frames_without_detections", "frames_dropped_stale",
+    for key in ("estimate_steps", "track_steps", "frames_without_detections", "frames_dropped_stale", "frames_skipped_stale",
                 "messages_dropped_sync", "messages_received_image", "messages_received_detections"):
         result[f"node_{key}"] = int(diag.get(key, 0) or 0)
     for key in ("processing_s", "latency_s", "input_delay_s", "queue_wait_s"):   # the node's view of its last frame
