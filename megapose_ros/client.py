@@ -165,15 +165,24 @@ class PoseNodeProcess:
     def alive(self) -> bool:
         return self.proc.poll() is None
 
-    def rss_mb(self) -> float:
-        """Resident memory of the node process (VmRSS of /proc/<pid>/status) in MiB; NaN once it ended."""
+    def memory_mb(self) -> dict[str, float]:
+        """Resident memory of the node process in MiB from /proc/<pid>/status: "rss" (VmRSS) and its parts
+        "anon" (heap, stacks), "file" (mapped files: libraries, models) and "shmem" (shared memory, e.g. the
+        Fast DDS shared-memory segments); NaN once it ended."""
+        keys = {"VmRSS:": "rss", "RssAnon:": "anon", "RssFile:": "file", "RssShmem:": "shmem"}
+        out = dict.fromkeys(keys.values(), float("nan"))
         try:
             for line in Path(f"/proc/{self.pid}/status").read_text().splitlines():
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
+                name = line.split(maxsplit=1)[0] if line else ""
+                if name in keys:
+                    out[keys[name]] = int(line.split()[1]) / 1024.0
         except OSError:
             pass
-        return float("nan")
+        return out
+
+    def rss_mb(self) -> float:
+        """Resident memory of the node process (VmRSS) in MiB; NaN once it ended."""
+        return self.memory_mb()["rss"]
 
     def log_text(self) -> str:
         if not self._log.closed:

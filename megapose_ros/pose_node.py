@@ -16,6 +16,9 @@ In mode track with track_without_detections (the default), detections are option
 detections have not arrived detections_timeout_s (of stamp time) after it is processed without them, for
 the objects already tracked (refiner only), so a detector slower than the camera still gives a pose per
 frame. A frame with detections is never replaced by a newer one without while it waits for the worker.
+With skip_stale_frames (the default), a tracked frame without detections that waited more than half an
+input period for the worker is skipped for the next one, which is then served fresh: a worker about as
+fast as the camera would otherwise serve every frame up to a period late (see flow.StaleFrameGate).
 """
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """`megapose-bench node` end to end, short (the node in its own process, best-effort topics at 30 Hz, the
-bundled example, small random ResNet-18 runs): the result has every field and sane values."""
+bundled example, small random ResNet-18 runs, a 3-second soak): the result has every field and sane values."""
 import argparse
 import random
 
@@ -15,7 +15,7 @@ def test_node_benchmark_short_run(tmp_path, monkeypatch):
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     parser = argparse.ArgumentParser()
     bench_node.add_arguments(parser)
-    args = parser.parse_args(["--duration-s", "3", "--so3-grid-size", "72", "--n-refiner-iterations", "1",
+    args = parser.parse_args(["--soak-minutes", "0.05", "--so3-grid-size", "72", "--n-refiner-iterations", "1",
                               "--coarse-run-dir", str(tmp_path / "c"), "--refiner-run-dir", str(tmp_path / "r"),
                               "--domain-id", str(random.randint(100, 199)), "--startup-timeout-s", "120"])
     r = bench_node.run(args)
@@ -26,5 +26,11 @@ def test_node_benchmark_short_run(tmp_path, monkeypatch):
     assert r["estimate_latency_ms"] > 0 and r["node_estimate_steps"] >= 1, r
     assert r["rss_mb"] > 100 and r["rss_mb_ready"] > 100, r
     assert 0 <= r["dropped_frames"] < r["frames_sent"]
+    # soak mode (3 s here): VmRSS at start and end, and its anonymous and shared-memory parts
+    assert r["soak"] and len(r["rss_samples_mb"]) >= 2, r
+    for prefix in ("rss", "rss_anon", "rss_shmem"):
+        start, end = r[f"{prefix}_mb_start"], r[f"{prefix}_mb_end"]
+        assert start > 0 and end > 0 and r[f"{prefix}_growth_mb"] == pytest.approx(end - start, abs=0.11), r
+    assert r["rss_anon_mb_end"] + r["rss_shmem_mb_end"] < r["rss_mb_end"], r
     # skipped stale frames are part of the dropped ones (never more than 1 in 2 in a row: see StaleFrameGate)
     assert r["skip_stale_frames"] is True and 0 <= r["node_frames_skipped_stale"] <= r["dropped_frames"], r

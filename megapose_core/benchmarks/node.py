@@ -110,7 +110,7 @@ def run(args) -> dict:
     result["transport"] = "builtin" if args.builtin_transport else "shm_profile"
     node = PoseNodeProcess(params, ros_process_env(domain, local_transport=local))
     sent: list[int] = []
-    rss_samples: list[tuple[float, float]] = []
+    rss_samples: list[tuple[float, dict]] = []  # (seconds since the first tracked frame, node.memory_mb())
     diag: dict = {}
     try:
         client = PoseNodeClient(domain, reliable=bool(args.reliable), name="megapose_bench_player",
@@ -153,7 +153,7 @@ def run(args) -> dict:
                 sent.append(stamp)
                 k += 1
                 if time.monotonic() >= next_rss:
-                    rss_samples.append((round(time.monotonic() - t0, 1), round(node.rss_mb(), 1)))
+                    rss_samples.append((round(time.monotonic() - t0, 1), node.memory_mb()))
                     next_rss += 10.0 if soak else 1.0
             # The frames still in the node: the first estimate may outlast a short run; then wait until no
             # output came for a while (the last frame itself is never released: nothing is stamped after it).
@@ -162,7 +162,7 @@ def run(args) -> dict:
             while len(client.frames) != n_seen:
                 n_seen = len(client.frames)
                 client.wait_for(lambda: len(client.frames) != n_seen, quiet_s)
-            rss_samples.append((round(time.monotonic() - t0, 1), round(node.rss_mb(), 1)))
+            rss_samples.append((round(time.monotonic() - t0, 1), node.memory_mb()))
             client.wait_diagnostics(lambda v: True, 1.0)
             diag = dict(client.diagnostics)
             frames = {s: f for s, f in client.frames.items() if f.detections is not None}
@@ -201,14 +201,18 @@ def run(args) -> dict:
             result[f"node_last_{key[:-2]}_ms"] = round(1000 * float(diag.get(key, "nan")), 1)
         except ValueError:
             result[f"node_last_{key[:-2]}_ms"] = None
-    result["rss_mb"] = rss_samples[-1][1] if rss_samples else None
+    result["rss_mb"] = round(rss_samples[-1][1]["rss"], 1) if rss_samples else None
     if soak and rss_samples:
-        # start: the first sample once the node has tracked a while (30 s, or a quarter of a short soak)
+        # start: the first sample once the node has tracked a while (30 s, or a quarter of a short soak).
+        # VmRSS and its parts: anonymous (the node's heap) and shared memory (Fast DDS's shared-memory
+        # segments, whose pages count once first touched: bounded by the segment sizes, see client.py).
         warm_s = min(30.0, duration_s / 4)
-        start = next((r for t, r in rss_samples if t >= warm_s), rss_samples[0][1])
-        result["rss_mb_start"], result["rss_mb_end"] = start, rss_samples[-1][1]
-        result["rss_growth_mb"] = round(rss_samples[-1][1] - start, 1)
-        result["rss_samples_mb"] = [r for _, r in rss_samples]
+        start = next((m for t, m in rss_samples if t >= warm_s), rss_samples[0][1])
+        end = rss_samples[-1][1]
+        for part, prefix in (("rss", "rss"), ("anon", "rss_anon"), ("shmem", "rss_shmem")):
+            result[f"{prefix}_mb_start"], result[f"{prefix}_mb_end"] = round(start[part], 1), round(end[part], 1)
+            result[f"{prefix}_growth_mb"] = round(end[part] - start[part], 1)
+        result["rss_samples_mb"] = [round(m["rss"], 1) for _, m in rss_samples]
     result["node_exit_code"], result["node_stop_s"] = code, round(stop_s, 2)
     result["node_log"] = str(node.log_path)
     return result
