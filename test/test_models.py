@@ -548,3 +548,24 @@ def test_bf16_autocast_and_channels_last_close_to_fp32():
         cast.configure_inference(cast_weights=True)
     model.configure_inference()
     torch.testing.assert_close(_forward(model, x), ref, rtol=0, atol=1e-6)
+
+
+def test_frozen_forward_is_bit_identical_and_follows_the_configuration():
+    for dtype in (None, torch.bfloat16):
+        model = _randomize_bn(random_pose_model("refiner", 27, "resnet18_width=0.25", seed=15))
+        model.configure_inference(autocast_dtype=dtype, channels_last=True, cast_weights=dtype is not None)
+        frozen = copy.deepcopy(model).configure_inference(autocast_dtype=dtype, channels_last=True,
+                                                          cast_weights=dtype is not None, freeze=True)
+        gen = torch.Generator().manual_seed(3)
+        for batch, (h, w) in ((1, (H // 2, W // 2)), (3, (H // 2, W // 2)), (2, (H // 4, W // 4))):
+            x = torch.rand(batch, 27, h, w, generator=gen)   # traced once, then other batches and sizes
+            with torch.inference_mode():
+                assert torch.equal(frozen(x), model(x)), (dtype, batch, h, w)
+        assert frozen._frozen_heads is not None and "_frozen_heads" not in dict(frozen.named_modules())
+        assert frozen.folded()._frozen_heads is None   # a copy does not carry the trace of old weights
+        with torch.enable_grad():                       # training forwards never use the trace
+            frozen.train()
+            x = torch.rand(2, 27, H // 4, W // 4, requires_grad=True)
+            assert frozen(x).requires_grad
+    with pytest.raises(ValueError, match="autocast"):
+        model.configure_inference(autocast_dtype=torch.bfloat16, freeze=True)

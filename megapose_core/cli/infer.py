@@ -99,7 +99,8 @@ def main(argv: list[str] | None = None) -> int:
         autocast = resolve_dtype(args.dtype, args.device)
         for net in (coarse, refiner):
             net.configure_inference(autocast_dtype=autocast, channels_last=True,
-                                    cast_weights=autocast is not None and args.device == "cpu")
+                                    cast_weights=autocast is not None and args.device == "cpu",
+                                    freeze=args.device == "cpu")
         db = MeshDatabase.from_folder(example_dir / "meshes", units=args.mesh_units)
         estimator = PoseEstimator(db, coarse, refiner, InferenceSettings(**settings), device=args.device,
                                   model_name=f"{args.coarse_run_dir.name}+{args.refiner_run_dir.name}")

@@ -175,9 +175,11 @@ class PoseEstimator:
         merged = dataclasses.replace(base, **settings)
         autocast = resolve_dtype(dtype, device)
         for net in (coarse, refiner):
-            # On CPU the weights are cast once (no per-layer casts); CUDA keeps autocast.
+            # On CPU the weights are cast once (no per-layer casts) and the forward is a frozen trace;
+            # CUDA keeps autocast.
+            on_cpu = torch.device(device).type == "cpu"
             net.configure_inference(autocast_dtype=autocast, channels_last=True,
-                                    cast_weights=autocast is not None and torch.device(device).type == "cpu")
+                                    cast_weights=autocast is not None and on_cpu, freeze=on_cpu and not compile)
             if compile:
                 net.backbone = torch.compile(net.backbone, dynamic=False)
         return cls(mesh_db, coarse, refiner, merged, device=device, model_name=model)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import warnings
 from typing import Dict, Optional, Sequence
 
 import torch
@@ -99,6 +100,8 @@ class PoseNetwork(nn.Module):
         self.autocast_dtype: Optional[torch.dtype] = None
         self.channels_last = False
         self.cast_weights = False
+        self.freeze = False
+        object.__setattr__(self, "_frozen_heads", None)  # not a registered submodule (see configure_inference)
         # Training-time reparameterisation of the pose head (None = official forward); see
         # set_pose_output_scale. Checkpoints hold the folded head, so loaders never see it.
         self.pose_output_scale: Optional[torch.Tensor] = None
@@ -123,7 +126,7 @@ class PoseNetwork(nn.Module):
     # -- speed options ---------------------------------------------------------------------------
     def configure_inference(
         self, autocast_dtype: Optional[torch.dtype] = None, channels_last: bool = False,
-        cast_weights: bool = False,
+        cast_weights: bool = False, freeze: bool = False,
     ) -> "PoseNetwork":
         """Set CPU/GPU speed options; returns ``self``.
 
@@ -136,14 +139,23 @@ class PoseNetwork(nn.Module):
         it keeps the rounded values (reload the model to get the float32 weights back).
         ``channels_last=True`` converts the weights (and each input) to NHWC, usually faster with oneDNN
         on CPU. ``torch.compile`` is optional and can wrap the configured module.
+        ``freeze=True`` runs inference forwards (eval mode, no grad) through a TorchScript trace of the
+        heads frozen at the first such call: the same kernels without the Python of ~50 module calls
+        (about 1 ms of a small network's CPU forward at batch 1; outputs bit-identical, tested). It
+        snapshots the weights of that call: configure again after changing them. Not with autocast
+        (``autocast_dtype`` without ``cast_weights``).
         """
         if autocast_dtype not in (None, torch.bfloat16, torch.float16):
             raise ValueError(f"autocast_dtype must be None, bfloat16 or float16, got {autocast_dtype}")
         if cast_weights and autocast_dtype is None:
             raise ValueError("cast_weights needs an autocast_dtype (the dtype to cast the weights to)")
+        if freeze and autocast_dtype is not None and not cast_weights:
+            raise ValueError("freeze does not trace autocast: use cast_weights=True with an autocast_dtype")
         self.autocast_dtype = autocast_dtype
         self.cast_weights = bool(cast_weights)
         self.channels_last = bool(channels_last)
+        self.freeze = bool(freeze)
+        object.__setattr__(self, "_frozen_heads", None)
         self.to(dtype=autocast_dtype if cast_weights else torch.float32)
         self.to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
         return self
@@ -177,7 +189,12 @@ class PoseNetwork(nn.Module):
 
     def folded(self) -> "PoseNetwork":
         """A copy whose pose head includes :attr:`pose_output_scale` (the same forward, official form)."""
-        net = copy.deepcopy(self)
+        frozen = self._frozen_heads  # a trace of these weights: not carried into the copy
+        object.__setattr__(self, "_frozen_heads", None)
+        try:
+            net = copy.deepcopy(self)
+        finally:
+            object.__setattr__(self, "_frozen_heads", frozen)
         if net.pose_output_scale is not None:
             with torch.no_grad():
                 s = net.pose_output_scale.to(net.pose_fc.weight.device, net.pose_fc.weight.dtype)
@@ -207,6 +224,27 @@ class PoseNetwork(nn.Module):
             out["renderings_logits"] = self.views_logits_head(feat)
         return out
 
+    def _run_heads(self, x: torch.Tensor) -> Dict[str, torch.Tensor]:
+        """``_heads``, through the frozen trace when ``freeze`` is on and this is an inference forward."""
+        if not (self.freeze and not self.training and not torch.is_grad_enabled()):
+            return self._heads(x)
+        if self._frozen_heads is None:
+            # TorchScript is deprecated in favour of torch.compile (no gain measured here, and minutes of
+            # compilation); should a later torch drop or break it, the eager forward is used instead.
+            try:
+                with torch.no_grad(), warnings.catch_warnings():
+                    warnings.simplefilter("ignore", DeprecationWarning)
+                    traced = torch.jit.trace(_Heads(self), x, strict=False, check_trace=False)
+                    # optimize_numerics=False: no conv-BN folding, so the outputs stay bit-identical
+                    frozen = torch.jit.freeze(traced.eval(), optimize_numerics=False)
+            except Exception as e:  # noqa: BLE001 - any tracing failure: fall back, once
+                warnings.warn(f"freeze: tracing the {self.kind} network failed ({type(e).__name__}: {e}); "
+                              "using the eager forward", RuntimeWarning, stacklevel=2)
+                self.freeze = False
+                return self._heads(x)
+            object.__setattr__(self, "_frozen_heads", frozen)
+        return self._frozen_heads(x)
+
     def net_forward(self, x: torch.Tensor) -> Dict[str, torch.Tensor]:
         """All heads: ``{"pose": [B, 9]}`` and/or ``{"renderings_logits": [B, n_views]}``."""
         if x.dim() != 4 or x.shape[1] != self.n_input_channels:
@@ -217,11 +255,11 @@ class PoseNetwork(nn.Module):
         if self.cast_weights:
             x = x.to(dtype=self.autocast_dtype,
                      memory_format=torch.channels_last if self.channels_last else torch.contiguous_format)
-            return {k: v.float() for k, v in self._heads(x).items()}
+            return {k: v.float() for k, v in self._run_heads(x).items()}
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
         if self.autocast_dtype is None:
-            return self._heads(x)
+            return self._run_heads(x)
         with torch.autocast(device_type=x.device.type, dtype=self.autocast_dtype):
             out = self._heads(x)
         return {k: v.float() for k, v in out.items()}
@@ -229,6 +267,17 @@ class PoseNetwork(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         out = self.net_forward(x)
         return out["pose"] if "pose" in out else out["renderings_logits"]
+
+
+class _Heads(nn.Module):
+    """``network._heads`` as a module of its own, for tracing."""
+
+    def __init__(self, network: PoseNetwork):
+        super().__init__()
+        self.network = network
+
+    def forward(self, x: torch.Tensor) -> Dict[str, torch.Tensor]:
+        return self.network._heads(x)
 
 
 def create_pose_model(config: PoseModelConfig) -> PoseNetwork:
