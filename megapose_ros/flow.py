@@ -1,6 +1,8 @@
 """Small thread-safe helpers of the node (pure Python): newest-only mailbox, rate meter, keyed throttle."""
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import threading
 import time
 from collections import deque
@@ -162,3 +164,65 @@ class StaleFrameGate:
             self._skipped_last = skip
             self.skipped += int(skip)
             return skip
+
+
+class _MallInfo2(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_size_t) for name in (
+        "arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+
+def _libc():
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    except OSError:
+        return None
+
+
+def _mallinfo2() -> _MallInfo2 | None:
+    libc = _libc()
+    fn = getattr(libc, "mallinfo2", None) if libc is not None else None  # glibc >= 2.33
+    if fn is None:
+        return None
+    fn.restype = _MallInfo2
+    return fn()
+
+
+class HeapTrimmer:
+    """Hands the C heap's free pages back to the system at most every `period_s` (glibc ``malloc_trim``).
+
+    The node allocates and frees megabyte buffers on several threads at camera rate (image messages on the
+    executor thread, network inputs and renders on the worker); glibc keeps freed blocks in per-thread
+    arenas, and a fragmented arena grows the resident size in steps of a few MB now and then over a long
+    run although nothing stays allocated. ``malloc_trim(0)`` releases the free pages (well under a
+    millisecond here). A no-op where the C library has no ``malloc_trim`` (not glibc).
+    """
+
+    def __init__(self, period_s: float = 5.0, clock: Callable[[], float] = time.monotonic):
+        self.period_s = float(period_s)
+        self._clock = clock
+        self._last = clock()
+        self.trims = 0
+        libc = _libc()
+        self._trim = getattr(libc, "malloc_trim", None) if libc is not None else None
+
+    @property
+    def available(self) -> bool:
+        return self._trim is not None
+
+    @staticmethod
+    def heap_in_use_mb() -> float:
+        """Bytes the C heap has handed out and not got back (glibc ``mallinfo2``: arena + mmapped blocks),
+        in MiB: what a leak in C/C++ code (torch, Mesa, DDS) would grow; NaN where unavailable. Resident
+        size beyond it is freed memory the allocator keeps, or memory not from malloc."""
+        info = _mallinfo2()
+        return float("nan") if info is None else (info.uordblks + info.hblkhd) / 2 ** 20
+
+    def maybe_trim(self) -> bool:
+        """Trim if `period_s` has passed since the last trim; True when it trimmed."""
+        now = self._clock()
+        if self._trim is None or now - self._last < self.period_s:
+            return False
+        self._last = now
+        self._trim(0)
+        self.trims += 1
+        return True

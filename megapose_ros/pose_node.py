@@ -47,7 +47,7 @@ from vision_msgs.msg import Detection2DArray, Detection3DArray
 from visualization_msgs.msg import MarkerArray
 
 from megapose_core.openmp_env import prefer_short_openmp_spin
-from megapose_ros.flow import KeyedThrottle, LatestSlot, RateMeter, StaleFrameGate
+from megapose_ros.flow import HeapTrimmer, KeyedThrottle, LatestSlot, RateMeter, StaleFrameGate
 from megapose_ros.overlay import draw_overlay
 from megapose_ros.time_sync import ApproximateTimeSync, stamp_ns
 from megapose_ros.tracking import PoseTracker
@@ -61,6 +61,7 @@ from msg_adapters.poses import ObjectPose, pose_to_msg, poses_to_detection3d_arr
 NODE_NAME = "megapose"
 SO3_GRID_SIZES = (72, 512, 576, 4608)  # megapose_core.hypotheses.SO3_GRID_SIZES (+ 512, an alias of 576)
 SYNC_POLL_PERIOD_S = 0.003  # how often the wall-clock detections timeout is checked (when on)
+HEAP_TRIM_PERIOD_S = 5.0  # free C-heap pages go back to the system this often (flow.HeapTrimmer)
 SHUTDOWN_JOIN_S = 1.0  # the worker gets this long to finish its frame; SIGINT/SIGTERM exit within 2 s
 
 # name -> (default, description). Types follow the defaults; `labels` is a string array.
@@ -190,6 +191,7 @@ class PoseNode(Node):
         self._diag_timer = self.create_timer(self.cfg["diagnostics_period_s"], self._publish_diagnostics)
 
         self._stop = threading.Event()
+        self._heap_trimmer = HeapTrimmer(HEAP_TRIM_PERIOD_S)
         self._tracker = None
         self._worker = threading.Thread(target=self._worker_main, name="megapose_worker", daemon=True)
         self._worker.start()
@@ -352,6 +354,7 @@ class PoseNode(Node):
                 self._problem("internal", f"{type(e).__name__}: {e}")
             if self._stale_gate is not None:
                 self._stale_gate.processed(time.monotonic() - t0)
+            self._heap_trimmer.maybe_trim()  # after publishing: off the latency path of this frame
             # The wall-clock rule only serves frames that the tracker can use without detections.
             self._sync.optional_wall_enabled = bool(self._tracker.tracks)
 
@@ -482,6 +485,10 @@ class PoseNode(Node):
                 "frames_processed": self._frames_processed,
                 "frames_dropped_stale": self._slot.dropped,
                 "frames_skipped_stale": self._stale_gate.skipped if self._stale_gate is not None else 0,
+                "heap_trims": self._heap_trimmer.trims,
+                # Memory that a leak would grow: C heap in use, and Python objects (pymalloc blocks).
+                "heap_in_use_mb": round(self._heap_trimmer.heap_in_use_mb(), 2),
+                "python_blocks": sys.getallocatedblocks(),
                 "messages_dropped_sync": sync.total_dropped(),
                 "sets_matched": sync.matched,
                 "objects": self._n_objects,

@@ -28,9 +28,11 @@ def test_node_benchmark_short_run(tmp_path, monkeypatch):
     assert 0 <= r["dropped_frames"] < r["frames_sent"]
     # soak mode (3 s here): VmRSS at start and end, and its anonymous and shared-memory parts
     assert r["soak"] and len(r["rss_samples_mb"]) >= 2, r
-    for prefix in ("rss", "rss_anon", "rss_shmem"):
+    for prefix in ("rss", "rss_anon", "rss_shmem", "heap_in_use"):
         start, end = r[f"{prefix}_mb_start"], r[f"{prefix}_mb_end"]
         assert start > 0 and end > 0 and r[f"{prefix}_growth_mb"] == pytest.approx(end - start, abs=0.11), r
+    assert r["python_blocks_start"] > 10_000 and r["python_blocks_end"] > 10_000, r
+    assert r["heap_in_use_mb_end"] < r["rss_anon_mb_end"], r
     assert r["rss_anon_mb_end"] + r["rss_shmem_mb_end"] < r["rss_mb_end"], r
     # skipped stale frames are part of the dropped ones (never more than 1 in 2 in a row: see StaleFrameGate)
     assert r["skip_stale_frames"] is True and 0 <= r["node_frames_skipped_stale"] <= r["dropped_frames"], r

@@ -10,7 +10,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from megapose_ros.flow import LatestSlot, StaleFrameGate
+from megapose_ros.flow import HeapTrimmer, LatestSlot, StaleFrameGate
 from megapose_ros.time_sync import ApproximateTimeSync, stamp_ns
 from megapose_ros.tracking import PoseTracker, projected_box
 
@@ -136,6 +136,19 @@ def test_no_skipping_when_the_worker_is_too_slow_or_before_it_has_measured():
     for _ in range(10):
         slow_then_fast.processed(0.025)                         # exponential average follows the new speed
     assert slow_then_fast.should_skip(0.020)
+
+
+def test_heap_trimmer_trims_at_most_once_per_period():
+    now = [100.0]
+    trimmer = HeapTrimmer(period_s=5.0, clock=lambda: now[0])
+    assert trimmer.available                     # glibc here
+    assert not trimmer.maybe_trim()              # the period starts at creation
+    now[0] += 5.0
+    assert trimmer.maybe_trim() and not trimmer.maybe_trim() and trimmer.trims == 1
+    now[0] += 4.9
+    assert not trimmer.maybe_trim()
+    now[0] += 0.2
+    assert trimmer.maybe_trim() and trimmer.trims == 2
 
 
 # ---------------------------------------------------------------- tracking without detections

@@ -65,6 +65,18 @@ def _restamp(msgs: dict, stamp_ns: int) -> None:
         h.stamp.sec, h.stamp.nanosec = sec, nanosec
 
 
+def _memory_sample(node, client) -> dict:
+    """The node's resident memory (VmRSS and parts, MiB) with its last reported heap_in_use_mb and
+    python_blocks."""
+    sample = node.memory_mb()
+    for key in ("heap_in_use_mb", "python_blocks"):
+        try:
+            sample[key] = float(client.diagnostics.get(key, "nan"))
+        except ValueError:
+            sample[key] = float("nan")
+    return sample
+
+
 def _resolve_model(model: str) -> str:
     if model != "auto":
         return model
@@ -110,7 +122,7 @@ def run(args) -> dict:
     result["transport"] = "builtin" if args.builtin_transport else "shm_profile"
     node = PoseNodeProcess(params, ros_process_env(domain, local_transport=local))
     sent: list[int] = []
-    rss_samples: list[tuple[float, dict]] = []  # (seconds since the first tracked frame, node.memory_mb())
+    rss_samples: list[tuple[float, dict]] = []  # (s since the first tracked frame, node.memory_mb() + diagnostics)
     diag: dict = {}
     try:
         client = PoseNodeClient(domain, reliable=bool(args.reliable), name="megapose_bench_player",
@@ -153,7 +165,7 @@ def run(args) -> dict:
                 sent.append(stamp)
                 k += 1
                 if time.monotonic() >= next_rss:
-                    rss_samples.append((round(time.monotonic() - t0, 1), node.memory_mb()))
+                    rss_samples.append((round(time.monotonic() - t0, 1), _memory_sample(node, client)))
                     next_rss += 10.0 if soak else 1.0
             # The frames still in the node: the first estimate may outlast a short run; then wait until no
             # output came for a while (the last frame itself is never released: nothing is stamped after it).
@@ -162,7 +174,7 @@ def run(args) -> dict:
             while len(client.frames) != n_seen:
                 n_seen = len(client.frames)
                 client.wait_for(lambda: len(client.frames) != n_seen, quiet_s)
-            rss_samples.append((round(time.monotonic() - t0, 1), node.memory_mb()))
+            rss_samples.append((round(time.monotonic() - t0, 1), _memory_sample(node, client)))
             client.wait_diagnostics(lambda v: True, 1.0)
             diag = dict(client.diagnostics)
             frames = {s: f for s, f in client.frames.items() if f.detections is not None}
@@ -193,7 +205,8 @@ def run(args) -> dict:
     else:
         result.update(estimate_latency_ms=None, track_hz=0.0, latency_ms_median=None, latency_ms_p90=None,
                       tracked_frames=0)
-    for key in ("estimate_steps", "track_steps", "frames_without_detections", "frames_dropped_stale", "frames_skipped_stale",
+    for key in ("estimate_steps", "track_steps", "frames_without_detections", "frames_dropped_stale",
+                "frames_skipped_stale", "heap_trims",
                 "messages_dropped_sync", "messages_received_image", "messages_received_detections"):
         result[f"node_{key}"] = int(diag.get(key, 0) or 0)
     for key in ("processing_s", "latency_s", "input_delay_s", "queue_wait_s"):   # the node's view of its last frame
@@ -203,15 +216,22 @@ def run(args) -> dict:
             result[f"node_last_{key[:-2]}_ms"] = None
     result["rss_mb"] = round(rss_samples[-1][1]["rss"], 1) if rss_samples else None
     if soak and rss_samples:
-        # start: the first sample once the node has tracked a while (30 s, or a quarter of a short soak).
+        # start: the first minute (a quarter of a short soak) once the node has tracked 30 s (or a quarter);
+        # end: the last minute; medians of the samples (every 10 s), as the node returns free heap pages
+        # every few seconds (flow.HeapTrimmer) and single samples move by a few MB with it.
         # VmRSS and its parts: anonymous (the node's heap) and shared memory (Fast DDS's shared-memory
-        # segments, whose pages count once first touched: bounded by the segment sizes, see client.py).
-        warm_s = min(30.0, duration_s / 4)
-        start = next((m for t, m in rss_samples if t >= warm_s), rss_samples[0][1])
-        end = rss_samples[-1][1]
-        for part, prefix in (("rss", "rss"), ("anon", "rss_anon"), ("shmem", "rss_shmem")):
-            result[f"{prefix}_mb_start"], result[f"{prefix}_mb_end"] = round(start[part], 1), round(end[part], 1)
-            result[f"{prefix}_growth_mb"] = round(end[part] - start[part], 1)
+        # segments, whose pages count once first touched: bounded by the segment sizes, see client.py);
+        # and what a leak would grow: the C heap in use and the Python blocks allocated (node diagnostics).
+        warm_s, span_s = min(30.0, duration_s / 4), min(60.0, duration_s / 4)
+        t_end = rss_samples[-1][0]
+        first = [m for t, m in rss_samples if warm_s <= t <= warm_s + span_s] or [rss_samples[0][1]]
+        last = [m for t, m in rss_samples if t >= t_end - span_s] or [rss_samples[-1][1]]
+        for part, prefix, digits in (("rss", "rss", 1), ("anon", "rss_anon", 1), ("shmem", "rss_shmem", 1),
+                                     ("heap_in_use_mb", "heap_in_use", 2), ("python_blocks", "python_blocks", 0)):
+            start, end = (statistics.median([m.get(part, float("nan")) for m in ms]) for ms in (first, last))
+            name = prefix if part == "python_blocks" else f"{prefix}_mb"
+            result[f"{name}_start"], result[f"{name}_end"] = round(start, digits), round(end, digits)
+            result[f"{prefix}_growth{'' if part == 'python_blocks' else '_mb'}"] = round(end - start, digits)
         result["rss_samples_mb"] = [round(m["rss"], 1) for _, m in rss_samples]
     result["node_exit_code"], result["node_stop_s"] = code, round(stop_s, 2)
     result["node_log"] = str(node.log_path)
