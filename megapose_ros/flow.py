@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import threading
 import time
 from collections import deque
@@ -171,20 +172,21 @@ class _MallInfo2(ctypes.Structure):
         "arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
 
 
-def _libc():
+@functools.lru_cache(maxsize=None)
+def _libc_function(name: str, restype=ctypes.c_int):
+    """A function of the C library, or None (not there, e.g. not glibc); looked up once (find_library
+    runs ldconfig)."""
     try:
-        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-    except OSError:
+        fn = getattr(ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6"), name)
+    except (OSError, AttributeError):
         return None
+    fn.restype = restype
+    return fn
 
 
 def _mallinfo2() -> _MallInfo2 | None:
-    libc = _libc()
-    fn = getattr(libc, "mallinfo2", None) if libc is not None else None  # glibc >= 2.33
-    if fn is None:
-        return None
-    fn.restype = _MallInfo2
-    return fn()
+    fn = _libc_function("mallinfo2", _MallInfo2)  # glibc >= 2.33
+    return fn() if fn is not None else None
 
 
 class HeapTrimmer:
@@ -202,8 +204,7 @@ class HeapTrimmer:
         self._clock = clock
         self._last = clock()
         self.trims = 0
-        libc = _libc()
-        self._trim = getattr(libc, "malloc_trim", None) if libc is not None else None
+        self._trim = _libc_function("malloc_trim")
 
     @property
     def available(self) -> bool:
