@@ -363,17 +363,13 @@ class PoseNode(Node):
         instead (see StaleFrameGate and the skip_stale_frames parameter)."""
         if self._stale_gate is None or "detections" in frame or not self._tracker.tracks:
             return False
-        try:
-            stamp = stamp_ns(frame["image"])
-        except Exception:
-            return False
+        stamp = _image_stamp(frame)
         with self._lock:
             arrival = self._image_arrival_ns.get(stamp)
-        if arrival is None or not self._stale_gate.should_skip((time.time_ns() - arrival) / 1e9):
-            return False
-        with self._lock:
-            self._image_arrival_ns.pop(stamp, None)
-        return True
+            skip = arrival is not None and self._stale_gate.should_skip((time.time_ns() - arrival) / 1e9)
+            if skip:
+                del self._image_arrival_ns[stamp]
+        return skip
 
     def _convert_inputs(self, frame: dict[str, Any]):
         """Messages -> (rgb, K, boxes or None without detections, depth) or None (the problem reported)."""
@@ -414,10 +410,7 @@ class PoseNode(Node):
     def _process(self, frame: dict[str, Any]) -> None:
         t0 = time.monotonic()
         start_ns = time.time_ns()
-        try:
-            image_stamp = stamp_ns(frame["image"])
-        except Exception:
-            image_stamp = None
+        image_stamp = _image_stamp(frame)
         with self._lock:
             arrival = self._image_arrival_ns.pop(image_stamp, None)
             if arrival is not None:
@@ -533,6 +526,14 @@ class PoseNode(Node):
         self._slot.close()
         self._worker.join(timeout_s)
         return not self._worker.is_alive()
+
+
+def _image_stamp(frame: dict[str, Any]) -> int | None:
+    """Stamp (ns) of the frame's image, None if it has none usable (the sync has reported it)."""
+    try:
+        return stamp_ns(frame["image"])
+    except Exception:
+        return None
 
 
 def run(args: list[str] | None = None) -> int:
