@@ -67,3 +67,14 @@ def test_infer_cli_writes_official_outputs(example, models_dir, capsys):
 def test_infer_cli_reports_bad_folders(tmp_path, capsys):
     assert infer_main([str(tmp_path), "--model", "random"]) == 2
     assert "image_rgb.png" in capsys.readouterr().err
+
+
+def test_infer_cli_runs_training_run_folders(example, models_dir, capsys):
+    runs = ["--coarse-run-dir", str(models_dir / "coarse-rgb-906902141"),
+            "--refiner-run-dir", str(models_dir / "refiner-rgb-653307694")]
+    assert infer_main([str(example), runs[0], runs[1]]) == 2           # both or neither
+    assert "give both" in capsys.readouterr().err
+    rc = infer_main([str(example), *runs, "--so3-grid-size", "72", "--n-refiner-iterations", "1", "--dtype", "fp32"])
+    assert rc == 0
+    assert "coarse-rgb-906902141+refiner-rgb-653307694" in capsys.readouterr().err
+    assert [r["label"] for r in json.loads((example / "outputs/object_data.json").read_text())] == ["obj_000005"]

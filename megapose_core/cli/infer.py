@@ -74,7 +74,6 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     from ..inference.estimator import PoseEstimator
-    from ..meshes import MeshDatabase
     from ..visualization import contour_overlay, mesh_overlay, pose_overlay_panel, render_full
 
     example_dir = args.example_dir
@@ -87,27 +86,15 @@ def main(argv: list[str] | None = None) -> int:
                                       n_pose_hypotheses=args.n_pose_hypotheses).items() if v is not None}
     settings["progress"] = True
     t0 = time.perf_counter()
-    if args.coarse_run_dir or args.refiner_run_dir:
-        if not (args.coarse_run_dir and args.refiner_run_dir):
-            print("megapose-infer: give both --coarse-run-dir and --refiner-run-dir", file=sys.stderr)
-            return 2
-        from ..inference.estimator import InferenceSettings
-        from ..inference.runtime import configure_runtime, resolve_dtype
-        from ..models import load_pose_model
-        configure_runtime(args.threads)
-        coarse, refiner = load_pose_model(args.coarse_run_dir), load_pose_model(args.refiner_run_dir)
-        autocast = resolve_dtype(args.dtype, args.device)
-        for net in (coarse, refiner):
-            net.configure_inference(autocast_dtype=autocast, channels_last=True,
-                                    cast_weights=autocast is not None and args.device == "cpu",
-                                    freeze=args.device == "cpu")
-        db = MeshDatabase.from_folder(example_dir / "meshes", units=args.mesh_units)
-        estimator = PoseEstimator(db, coarse, refiner, InferenceSettings(**settings), device=args.device,
-                                  model_name=f"{args.coarse_run_dir.name}+{args.refiner_run_dir.name}")
-    else:
-        estimator = PoseEstimator.create(example_dir / "meshes", mesh_units=args.mesh_units, model=args.model,
-                                         models_dir=args.models_dir, device=args.device, use_depth=args.depth,
-                                         dtype=args.dtype, num_threads=args.threads, **settings)
+    if bool(args.coarse_run_dir) != bool(args.refiner_run_dir):
+        print("megapose-infer: give both --coarse-run-dir and --refiner-run-dir", file=sys.stderr)
+        return 2
+    # Run folders, when given, replace --model (PoseEstimator.create).
+    estimator = PoseEstimator.create(example_dir / "meshes", mesh_units=args.mesh_units, model=args.model,
+                                     models_dir=args.models_dir, device=args.device, use_depth=args.depth,
+                                     dtype=args.dtype, num_threads=args.threads,
+                                     coarse_run_dir=args.coarse_run_dir, refiner_run_dir=args.refiner_run_dir,
+                                     **settings)
     print(f"[megapose-infer] model {estimator.model_name}, {len(detections)} detection(s), "
           f"loaded in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     results = estimator.estimate(rgb, K, detections, depth=depth)
