@@ -152,6 +152,27 @@ def load_mesh(path: str | Path, label: str | None = None, units: str = "mm",
                 texture=texture, vertex_normals=normals)
 
 
+def simplified_mesh(mesh: Mesh, max_faces: int, label: str | None = None) -> Mesh:
+    """A shape-only copy of ``mesh`` with at most ``max_faces`` faces (quadric decimation,
+    ``fast-simplification`` through trimesh; no colours or texture): for renders where only the geometry
+    matters and per-vertex work dominates (llvmpipe draws a 45 k-face mesh at ~2.5 ms per view).
+    The mesh itself is returned, relabelled, when it already has few enough faces or cannot be decimated.
+    """
+    label = label or mesh.label
+    if len(mesh.faces) <= max_faces:
+        return dataclasses.replace(mesh, label=label)
+    tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    try:
+        small = tm.simplify_quadric_decimation(face_count=int(max_faces))
+    except Exception:  # decimation backend missing or failing: keep the full mesh
+        return dataclasses.replace(mesh, label=label)
+    if len(small.faces) == 0:
+        return dataclasses.replace(mesh, label=label)
+    return Mesh(label=label, path=mesh.path, vertices=np.asarray(small.vertices, dtype=np.float64),
+                faces=np.asarray(small.faces, dtype=np.int64), vertex_colors=None, uv=None, texture=None,
+                vertex_normals=np.asarray(small.vertex_normals, dtype=np.float64))
+
+
 def find_mesh_files(folder: str | Path) -> dict[str, Path]:
     """Label → mesh file for a meshes folder in either official layout.
 

@@ -71,7 +71,9 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "mode": ("estimate", "estimate: full estimate on every frame; track: refine each object from its previous "
              "pose, full estimate only for new or lost objects."),
     "device": ("cpu", "Torch device: cpu | cuda | cuda:N."),
-    "model": ("default", "Model: 'default' (the bundled one), 'random' (smoke test: random ResNet-34 weights), "
+    "model": ("default", "Model: 'default' (the bundled one; with use_depth and no trained default installed, "
+              "'geometric'), 'geometric' (training-free RGB-D: depth scoring + ICP, needs use_depth), 'random' "
+              "(smoke test: random ResNet-34 weights), "
               "'random:<backbone_str>' (random weights of a smaller backbone, e.g. random:resnet18_width=0.25) or an "
               "official name such as megapose-1.0-RGB (then its checkpoints are read from models_dir)."),
     "coarse_run_dir": ("", "Training run folder of the coarse network (official layout: config.yaml + "
@@ -153,6 +155,7 @@ class PoseNode(Node):
         self._events: Counter = Counter()  # PoseTracker events, summed over the frames
         self._model_name = (f"{Path(self.cfg['coarse_run_dir']).name}+{Path(self.cfg['refiner_run_dir']).name}"
                             if self.cfg["coarse_run_dir"] else self.cfg["model"])
+        self._model_note = ""   # why the model running is not the one asked for (diagnostics)
         self._state = "starting"  # starting | loading | ready | failed
         self._throttle = KeyedThrottle(self.cfg["warn_throttle_s"])
 
@@ -219,6 +222,9 @@ class PoseNode(Node):
              f"device must be cpu, cuda or cuda:N, got {cfg['device']!r}"),
             (bool(cfg["coarse_run_dir"]) == bool(cfg["refiner_run_dir"]),
              "give both coarse_run_dir and refiner_run_dir, or neither"),
+            (cfg["model"] != "geometric" or cfg["use_depth"] or bool(cfg["coarse_run_dir"]),
+             "model geometric scores poses against the depth image: set use_depth:=true (and remap depth to "
+             "the depth stream registered to the colour image)"),
             (cfg["so3_grid_size"] in SO3_GRID_SIZES,
              f"so3_grid_size must be one of {SO3_GRID_SIZES}, got {cfg['so3_grid_size']}"),
             (cfg["n_pose_hypotheses"] >= 0, "n_pose_hypotheses must be >= 0 (0 = the model's default)"),
@@ -292,15 +298,22 @@ class PoseNode(Node):
             labels = [l for l in cfg["labels"] if l in available]
             if not labels:
                 raise ConfigError(f"none of the labels {cfg['labels']} has a mesh in {cfg['meshes_dir']}")
+        model = cfg["model"]
+        if not cfg["coarse_run_dir"]:
+            from megapose_core.models.embedded import resolve_default_model
+            model, note = resolve_default_model(model, cfg["use_depth"])
+            if note:
+                self._model_note = note
+                self.get_logger().warning(f"model:={cfg['model']}: {note}")
         settings = {"so3_grid_size": cfg["so3_grid_size"]}
         if cfg["n_pose_hypotheses"] > 0:
             settings["n_pose_hypotheses"] = cfg["n_pose_hypotheses"]
-        est = PoseEstimator.create(meshes_dir=cfg["meshes_dir"], mesh_units=cfg["mesh_units"], model=cfg["model"],
+        est = PoseEstimator.create(meshes_dir=cfg["meshes_dir"], mesh_units=cfg["mesh_units"], model=model,
                                    models_dir=cfg["models_dir"], device=cfg["device"], use_depth=cfg["use_depth"],
                                    labels=labels, dtype=cfg["dtype"], num_threads=cfg["num_threads"] or None,
                                    coarse_run_dir=cfg["coarse_run_dir"], refiner_run_dir=cfg["refiner_run_dir"],
                                    **settings)
-        self._model_name = str(getattr(est, "model_name", cfg["model"]))
+        self._model_name = str(getattr(est, "model_name", model))
         if getattr(est, "requires_depth", False) and not cfg["use_depth"]:
             raise ConfigError(f"model {self._model_name!r} needs depth: set use_depth:=true")
         self._tracker = PoseTracker(
@@ -468,6 +481,8 @@ class PoseNode(Node):
                 "state": self._state,
                 "mode": self.cfg["mode"],
                 "model": self._model_name,
+                "model_requested": self.cfg["model"],
+                "model_note": self._model_note,
                 "device": self.cfg["device"],
                 "input_rate_hz": self._image_rate.rate(),
                 "output_rate_hz": self._output_rate.rate(),

@@ -31,9 +31,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="megapose-demo", description=__doc__.splitlines()[0].strip("`"))
     p.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})")
     p.add_argument("--model", default="default",
-                   help="'default' (the embedded model; while it is not installed, random weights of the small "
-                        "architecture, with a notice), 'random' / 'random:<backbone>' (random weights, smoke test) or "
-                        "an official name with --models-dir")
+                   help="'default' (the embedded model; while it is not installed, the training-free RGB-D model "
+                        "'geometric' on the example's depth, with a notice), 'geometric', 'random' / "
+                        "'random:<backbone>' (random weights, smoke test) or an official name with --models-dir")
     p.add_argument("--models-dir", default=None, help="folder of the official megapose-1.0-* run folders")
     p.add_argument("--coarse-run-dir", default=None, help="own coarse training run (with --refiner-run-dir)")
     p.add_argument("--refiner-run-dir", default=None, help="own refiner training run (with --coarse-run-dir)")
@@ -47,25 +47,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout-s", type=float, default=600.0, help="longest wait for the node, per frame")
     p.add_argument("--domain-id", type=int, default=None, help="ROS domain (default: random in 100-199)")
     p.add_argument("--no-overlays", action="store_true", help="do not write the overlay images")
+    p.add_argument("--depth", action="store_true",
+                   help="also send the example's depth images (always on for 'geometric')")
+    p.add_argument("--json", action="store_true",
+                   help="print the summary as one JSON object on the last line (median_err_mm, median_err_deg, "
+                        "track_hz, first_frame_s, ...)")
     return p
 
 
-SMALL_RANDOM_MODEL = "random:resnet18_width=0.25"
-
-
 def resolve_model(model: str) -> tuple[str, str | None]:
-    """(model to run, notice or None): 'default' becomes SMALL_RANDOM_MODEL while the embedded model is missing."""
-    if model != "default":
+    """(model to run, notice or None): 'default' becomes 'geometric' (the bundled example has depth) while
+    no trained default model is installed."""
+    from megapose_core.models.embedded import resolve_default_model
+    resolved, note = resolve_default_model(model, use_depth=True)
+    if note is None:
         return model, None
-    from megapose_core.models.embedded import embedded_run_dirs
-    missing = [d for d in embedded_run_dirs() if not (d / "checkpoint.pth.tar").is_file()]
-    if not missing:
-        return model, None
-    return SMALL_RANDOM_MODEL, ("NOTICE: the embedded default model is not installed in this build (it is still "
-                      f"being trained); running with model='{SMALL_RANDOM_MODEL}' (random weights of the small "
-                      "default architecture, tracks kept whatever their "
-                      "score): the poses below are NOT meaningful, only the pipeline is. Use --model with an "
-                      "official model or --coarse-run-dir/--refiner-run-dir for real poses.")
+    return resolved, f"NOTICE: {note}; it uses the example's depth images."
 
 
 def pose_errors(TCO: np.ndarray, TCO_gt: np.ndarray) -> tuple[float, float]:
@@ -121,12 +118,14 @@ def run(args) -> int:
     model, notice = (args.model, None) if own_runs else resolve_model(args.model)
     if notice:
         print(notice, flush=True)
+    use_depth = bool(args.depth or model == "geometric")
     domain = args.domain_id if args.domain_id is not None else random.randint(100, 199)
     params = {"meshes_dir": str(ex.meshes_dir), "mesh_units": "mm", "mode": "track", "model": model,
               "models_dir": args.models_dir, "coarse_run_dir": args.coarse_run_dir,
               "refiner_run_dir": args.refiner_run_dir, "labels": labels, "so3_grid_size": args.so3_grid_size,
               "n_refiner_iterations": args.n_refiner_iterations, "device": args.device, "dtype": args.dtype,
-              "num_threads": args.num_threads, "reliable_qos": True, "diagnostics_period_s": 0.5}
+              "num_threads": args.num_threads, "reliable_qos": True, "diagnostics_period_s": 0.5,
+              "use_depth": use_depth}
     if model.startswith("random"):  # random weights give meaningless scores: keep the tracks instead of re-estimating
         params.update(score_threshold=0.0, reinit_iou_threshold=0.0)
     print(f"megapose-demo: {n_frames} frames of the bundled example, objects {', '.join(labels)}, "
@@ -137,7 +136,7 @@ def run(args) -> int:
     t_first = t_track_start = t_end = None
     diag: dict = {}
     try:
-        client = PoseNodeClient(domain, reliable=True, name="megapose_demo_player")
+        client = PoseNodeClient(domain, reliable=True, use_depth=use_depth, name="megapose_demo_player")
         try:
             state = client.wait_ready(args.timeout_s)
             if state != "ready":
@@ -154,7 +153,8 @@ def run(args) -> int:
                           "hypotheses each (the slow step; the later frames are tracked)...", flush=True)
                 t_send = time.monotonic()
                 stamp = time.time_ns()
-                client.publish_frame(stamp, rgb, ex.K, boxes, frame_id="camera_optical")
+                client.publish_frame(stamp, rgb, ex.K, boxes, depth=ex.frame_depth(i) if use_depth else None,
+                                     frame_id="camera_optical")
                 result = client.wait_frame(stamp, args.timeout_s)
                 now = time.monotonic()
                 if i == 0:
@@ -204,7 +204,7 @@ def run(args) -> int:
         "first_frame_s": round(t_first, 3) if t_first is not None else None,
         "track_hz": round(track_hz, 2) if track_hz else None,
         "estimate_steps": int(diag.get("estimate_steps", 0) or 0), "track_steps": int(diag.get("track_steps", 0) or 0),
-        "node_exit_code": code, "node_stop_s": round(stop_s, 2), "notice": notice,
+        "node_exit_code": code, "node_stop_s": round(stop_s, 2), "notice": notice, "use_depth": use_depth,
     }
     (out / "poses.json").write_text(json.dumps({"summary": summary, "K": ex.K.tolist(), "frames": records},
                                                indent=1))
@@ -215,6 +215,9 @@ def run(args) -> int:
           f"({summary['estimate_steps']} estimate / {summary['track_steps']} track steps)"
           + (" [random weights: errors are not meaningful]" if model.startswith("random") else ""))
     print(f"wrote {out / 'poses.json'}" + (f" and {n_overlays} overlays" if n_overlays else ""))
+    if args.json:
+        print(json.dumps({"median_err_mm": summary["median_translation_error_mm"],
+                          "median_err_deg": summary["median_rotation_error_deg"], **summary}))
     return 0 if len(records) == n_frames and code == 0 else 1
 
 

@@ -133,12 +133,15 @@ class PoseEstimator:
 
         Args:
             meshes_dir: folder of meshes (``<label>.ply`` or ``<label>/<mesh>``).
-            model: "default" (the embedded model), "random" (smoke mode: random weights, ResNet-34 as the
+            model: "default" (the embedded model; with ``use_depth`` and no embedded model installed, the
+                geometric model), "geometric" (training-free RGB-D: returns a
+                :class:`~megapose_core.inference.geometric.GeometricPoseEstimator`, needs ``use_depth``), "random" (smoke mode: random weights, ResNet-34 as the
                 official networks), "random:<backbone_str>" (random weights of another backbone, e.g.
                 ``random:resnet18_width=0.25`` to time a small network), or an official
                 name (``megapose-1.0-RGB``, ``-RGBD``, ``-RGB-multi-hypothesis``, ``-RGB-multi-hypothesis-icp``)
                 resolved in ``models_dir``.
-            use_depth: run ICP on depth when the model asks for it (named ``-icp``) — depth must then be given.
+            use_depth: depth images will be given: ICP on depth when the model asks for it (named ``-icp``);
+                required by "geometric".
             dtype: "fp32", "bf16" (autocast) or "auto" (bf16 on CPUs with native bf16, fp32 elsewhere).
             num_threads: torch intra-op threads (default: all cores).
             coarse_run_dir, refiner_run_dir: training run folders (official format, e.g. written by
@@ -148,7 +151,17 @@ class PoseEstimator:
             settings: overrides of :class:`InferenceSettings` fields.
         """
         from ..models import load_named_model, random_pose_model
+        from ..models.embedded import GEOMETRIC_NAME, resolve_default_model
         from .runtime import configure_runtime, resolve_dtype
+        if not (coarse_run_dir or refiner_run_dir):
+            model, _ = resolve_default_model(model, use_depth)
+        if model == GEOMETRIC_NAME and not (coarse_run_dir or refiner_run_dir):
+            from .geometric import DepthRequired, GeometricPoseEstimator
+            if not use_depth:
+                raise DepthRequired("model 'geometric' scores poses against the depth image: it needs depth "
+                                    "(use_depth=True; the node: use_depth:=true; the CLIs: --depth)")
+            return GeometricPoseEstimator.create(meshes_dir, mesh_units=mesh_units, labels=labels,
+                                                 num_threads=num_threads, **settings)
         configure_runtime(num_threads)
         mesh_db = MeshDatabase.from_folder(meshes_dir, units=mesh_units, labels=labels)
         base = InferenceSettings()
@@ -216,20 +229,6 @@ class PoseEstimator:
             raise ValueError(f"model {self.model_name!r} needs a depth image (RGB-D refiner)")
         return Observation(images=image[None], K=K_t)
 
-    def _check_detection(self, det: Detection, hw: tuple[int, int]) -> str | None:
-        if det.label not in self.mesh_db:
-            return f"unknown label {det.label!r} (no mesh; known: {', '.join(self.labels[:10])})"
-        box = np.asarray(det.box, dtype=np.float64)
-        if box.shape != (4,) or not np.isfinite(box).all():
-            return f"invalid box {det.box!r} (needs 4 finite numbers x1, y1, x2, y2)"
-        x1, y1, x2, y2 = box
-        if x2 - x1 < 1 or y2 - y1 < 1:
-            return f"degenerate box {det.box!r} (width and height must be >= 1 px)"
-        H, W = hw
-        if x2 <= 0 or y2 <= 0 or x1 >= W or y1 >= H:
-            return f"box {det.box!r} lies outside the {W}x{H} image"
-        return None
-
     # -- the two entry points -----------------------------------------------------------------------
     def estimate(self, rgb: np.ndarray, K: np.ndarray, detections: Iterable[Detection | tuple],
                  depth: np.ndarray | None = None, n_refiner_iterations: int | None = None,
@@ -255,7 +254,7 @@ class PoseEstimator:
         results = [PoseEstimate(label=d.label, TCO=None, box=tuple(float(v) for v in d.box)) for d in dets]
         keep = []
         for i, d in enumerate(dets):
-            problem = self._check_detection(d, obs.hw)
+            problem = check_detection(d, obs.hw, self.mesh_db)
             if problem:
                 results[i].error = problem
             else:
@@ -412,3 +411,19 @@ def _sigmoid(x: float) -> float:
     if x == float("-inf"):
         return 0.0
     return 1.0 / (1.0 + math.exp(-x)) if x > -50 else 0.0
+
+
+def check_detection(det: Detection, hw: tuple[int, int], mesh_db: MeshDatabase) -> str | None:
+    """Why a detection cannot be estimated in an (H, W) image (unknown label, bad box), or None."""
+    if det.label not in mesh_db:
+        return f"unknown label {det.label!r} (no mesh; known: {', '.join(mesh_db.labels[:10])})"
+    box = np.asarray(det.box, dtype=np.float64)
+    if box.shape != (4,) or not np.isfinite(box).all():
+        return f"invalid box {det.box!r} (needs 4 finite numbers x1, y1, x2, y2)"
+    x1, y1, x2, y2 = box
+    if x2 - x1 < 1 or y2 - y1 < 1:
+        return f"degenerate box {det.box!r} (width and height must be >= 1 px)"
+    H, W = hw
+    if x2 <= 0 or y2 <= 0 or x1 >= W or y1 >= H:
+        return f"box {det.box!r} lies outside the {W}x{H} image"
+    return None

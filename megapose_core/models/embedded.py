@@ -10,6 +10,7 @@ import torch
 from .checkpoint import load_pose_model
 
 EMBEDDED_NAME = "default"
+GEOMETRIC_NAME = "geometric"   # the training-free RGB-D model (megapose_core.inference.geometric)
 
 
 class EmbeddedModelMissing(FileNotFoundError):
@@ -20,6 +21,21 @@ def embedded_run_dirs() -> tuple[Path, Path]:
     """(coarse_run_dir, refiner_run_dir) of the embedded model inside the installed package."""
     root = Path(str(resources.files("megapose_core").joinpath("data", "models")))
     return root / f"{EMBEDDED_NAME}-coarse", root / f"{EMBEDDED_NAME}-refiner"
+
+
+def embedded_model_installed() -> bool:
+    """True when both run folders of the embedded default model are in this installation."""
+    return all((d / "checkpoint.pth.tar").is_file() for d in embedded_run_dirs())
+
+
+def resolve_default_model(model: str, use_depth: bool) -> tuple[str, str | None]:
+    """(model to run, notice or None): ``"default"`` with depth and no embedded model installed runs the
+    training-free ``"geometric"`` model; every other case is returned as it is (``"default"`` without
+    depth then fails to load with :class:`EmbeddedModelMissing`)."""
+    if model != EMBEDDED_NAME or not use_depth or embedded_model_installed():
+        return model, None
+    return GEOMETRIC_NAME, ("no trained default model is installed: model 'default' with depth runs the "
+                            "training-free RGB-D model 'geometric' (depth-based scoring + ICP)")
 
 
 def load_default_model(device: str | torch.device = "cpu"):
@@ -34,6 +50,7 @@ def load_default_model(device: str | torch.device = "cpu"):
     if missing:
         raise EmbeddedModelMissing(
             f"the embedded default model is not in this installation (missing {', '.join(missing)}). "
-            "Use model='random' for a smoke test, an official megapose-1.0-* model with models_dir, "
-            "or train one with megapose-train.")
+            "With a depth camera use model='geometric' (training-free, RGB-D); otherwise an official "
+            "megapose-1.0-* model with models_dir, your own megapose-train runs, or model='random' for a "
+            "smoke test.")
     return load_pose_model(coarse_dir, device=device), load_pose_model(refiner_dir, device=device)
