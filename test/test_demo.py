@@ -1,5 +1,6 @@
-"""megapose-demo end to end (the node in its own process, real topics) on 3 frames of the bundled example
-with small random ResNet-18 runs, and its fallback to the random model while the embedded one is missing."""
+"""megapose-demo end to end (the node in its own process, real topics) on frames of the bundled example:
+with small random ResNet-18 runs, with its default (the training-free geometric model on the example's
+depth while no trained default is installed: real poses), and that fallback itself."""
 import json
 import random
 import subprocess
@@ -49,15 +50,38 @@ def test_demo_writes_poses_and_overlays(small_runs, tmp_path):
     assert "Traceback" not in text and "Traceback" not in (out / "node.log").read_text()
 
 
-def test_missing_embedded_model_falls_back_to_random(monkeypatch, tmp_path):
+@pytest.mark.timeout(240)
+def test_demo_default_gives_real_poses(tmp_path):
+    out = tmp_path / "demo_out"
+    domain = random.randint(100, 199)
+    cmd = [sys.executable, "-m", "megapose_core.cli.demo", "--out", str(out), "--frames", "4", "--no-overlays",
+           "--so3-grid-size", "72", "--domain-id", str(domain), "--timeout-s", "150", "--json"]
+    proc = subprocess.run(cmd, env=ros_helpers.ros_env(domain), cwd=REPO, capture_output=True, text=True, timeout=220)
+    text = proc.stdout + proc.stderr
+    assert proc.returncode == 0, text[-4000:]
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    from megapose_core.models.embedded import embedded_model_installed
+    if not embedded_model_installed():
+        assert summary["model"] == "geometric" and "NOTICE" in proc.stdout and summary["use_depth"]
+    assert summary["frames_with_poses"] == 4 and summary["poses"] == 12
+    assert summary["median_err_mm"] <= 5 and summary["median_err_deg"] <= 3
+    assert summary["first_frame_s"] > 0 and summary["track_hz"] > 0
+    errors = [o["translation_error_mm"] for f in json.loads((out / "poses.json").read_text())["frames"]
+              for o in f["objects"]]
+    assert len(errors) == 12 and max(errors) < 10
+
+
+def test_missing_embedded_model_falls_back_to_geometric(monkeypatch, tmp_path):
     from megapose_core.cli import demo
     from megapose_core.models import embedded
     monkeypatch.setattr(embedded, "embedded_run_dirs", lambda: (tmp_path / "c", tmp_path / "r"))
     model, notice = demo.resolve_model("default")
-    assert model == "random:resnet18_width=0.25" and "NOTICE" in notice and "not installed" in notice
+    assert model == "geometric" and "NOTICE" in notice and "no trained default model is installed" in notice
     assert demo.resolve_model("megapose-1.0-RGB") == ("megapose-1.0-RGB", None)
+    assert embedded.resolve_default_model("default", use_depth=False) == ("default", None)
     for d in ("c", "r"):
         (tmp_path / d).mkdir()
         (tmp_path / d / "checkpoint.pth.tar").write_bytes(b"x")
     assert demo.resolve_model("default") == ("default", None)
+    assert embedded.resolve_default_model("default", use_depth=True) == ("default", None)
     assert demo.build_parser().parse_args([]).out == demo.DEFAULT_OUT

@@ -239,6 +239,7 @@ def make_node(ctx, **params):
     ({"n_pose_hypotheses": -1}, "n_pose_hypotheses must be >= 0"),
     ({"dtype": "fp16"}, "dtype must be auto, fp32 or bf16"),
     ({"detections_timeout_s": -0.5}, "detections_timeout_s must be >= 0"),
+    ({"model": "geometric"}, "model geometric scores poses against the depth image: set use_depth:=true"),
 ])
 def test_bad_parameters_are_refused(rclpy_context, params, match):
     from megapose_ros.pose_node import ConfigError

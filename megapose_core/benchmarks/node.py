@@ -26,7 +26,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--rate-hz", type=float, default=30.0, help="input frame rate")
     parser.add_argument("--model", default="auto",
                         help="'auto' (embedded default if installed, else random), 'default', 'random', or an "
-                             "official name with --models-dir")
+                             "official name with --models-dir, or 'geometric' (the example's depth travels too)")
     parser.add_argument("--models-dir", default=None)
     parser.add_argument("--coarse-run-dir", default=None, help="own coarse run (with --refiner-run-dir)")
     parser.add_argument("--refiner-run-dir", default=None)
@@ -94,9 +94,11 @@ def run(args) -> dict:
     order = list(range(ex.n_frames)) + list(range(ex.n_frames - 2, 0, -1))  # back and forth: no jump
     boxes = [[(label, tuple(float(v) for v in o["bbox_obj"]), 1.0)]
              for f in ex.frames for o in f["objects"] if o["label"] == label]
-    base = {i: frame_messages(0, ex.frame_rgb(i), ex.K, boxes[i], frame_id="camera_optical") for i in order}
     own_runs = bool(args.coarse_run_dir and args.refiner_run_dir)
     model = "random" if own_runs else _resolve_model(args.model)
+    use_depth = model == "geometric"   # the example's depth images travel with the frames
+    base = {i: frame_messages(0, ex.frame_rgb(i), ex.K, boxes[i], depth=ex.frame_depth(i) if use_depth else None,
+                              frame_id="camera_optical") for i in order}
     soak = args.soak_minutes > 0
     duration_s = args.soak_minutes * 60.0 if soak else args.duration_s
     domain = args.domain_id if args.domain_id is not None else random.randint(100, 199)
@@ -108,7 +110,7 @@ def run(args) -> dict:
               "reliable_qos": bool(args.reliable), "track_without_detections": True,
               "detections_timeout_s": args.detections_timeout_s,
               "detections_wall_timeout_s": args.detections_wall_timeout_s, "diagnostics_period_s": 0.2,
-              "skip_stale_frames": not args.no_skip_stale_frames}
+              "skip_stale_frames": not args.no_skip_stale_frames, "use_depth": use_depth}
     if args.score_threshold is not None:
         params["score_threshold"] = float(args.score_threshold)
     result = {"benchmark": "node", "scene": "bundled", "label": label, "device": args.device,
@@ -126,7 +128,7 @@ def run(args) -> dict:
     diag: dict = {}
     try:
         client = PoseNodeClient(domain, reliable=bool(args.reliable), name="megapose_bench_player",
-                                local_transport=local)
+                                local_transport=local, use_depth=use_depth)
         try:
             t_start = time.monotonic()
             state = client.wait_ready(args.startup_timeout_s)

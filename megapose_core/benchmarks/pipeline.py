@@ -19,7 +19,8 @@ import numpy as np
 def add_arguments(parser) -> None:
     parser.add_argument("--model", default="auto",
                         help="'auto' (embedded default if installed, else random ResNet-34), 'default', 'random', "
-                             "or an official name with --models-dir")
+                             "'geometric' (training-free RGB-D, uses the scene's depth) or an official name with "
+                             "--models-dir")
     parser.add_argument("--models-dir", default=None)
     parser.add_argument("--coarse-run-dir", default=None, help="time these training runs instead of --model")
     parser.add_argument("--refiner-run-dir", default=None)
@@ -28,7 +29,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--dtype", default="auto", choices=["auto", "fp32", "bf16"])
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--so3-grid-size", type=int, default=576)
-    parser.add_argument("--n-refiner-iterations", type=int, default=5)
+    parser.add_argument("--n-refiner-iterations", type=int, default=None,
+                        help="refiner iterations (geometric: render + ICP rounds) of the full estimate (default: "
+                             "the model's, 5 for the networks)")
     parser.add_argument("--track-steps", type=int, default=30)
     parser.add_argument("--skip-estimate", action="store_true", help="only time the tracking step")
     parser.add_argument("--compile", action="store_true", help="torch.compile the backbones")
@@ -49,31 +52,49 @@ def _lmo_scene(data: str | None):
             T = np.eye(4)
             T[:3, :3] = np.array(gt[k]["cam_R_m2c"]).reshape(3, 3)
             T[:3, 3] = np.array(gt[k]["cam_t_m2c"]) / 1000
-            return root / "models", "obj_000005", rgb, np.array(cam["cam_K"]).reshape(3, 3), (x, y, x + w, y + h), T, "lmo"
+            depth = (cv2.imread(str(root / "test/000002/depth/000003.png"), cv2.IMREAD_UNCHANGED).astype(np.float32)
+                     * float(cam.get("depth_scale", 1.0)) / 1000)
+            return (root / "models", "obj_000005", rgb, depth, np.array(cam["cam_K"]).reshape(3, 3),
+                    (x, y, x + w, y + h), T, "lmo")
     from ..examples import bundled_example
     ex = bundled_example()
-    return ex.meshes_dir, ex.label, ex.rgb, ex.K, ex.box, ex.TCO, "bundled"
+    return ex.meshes_dir, ex.label, ex.rgb, ex.frame_depth(0), ex.K, ex.box, ex.TCO, "bundled"
+
+
+def cpu_flags() -> str:
+    """"avx512_bf16", "avx2" or "" (which of these the CPU has, from /proc/cpuinfo): numbers differ by CPU."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return ""
+    return "avx512_bf16" if "avx512_bf16" in text else ("avx2" if "avx2" in text else "")
 
 
 def run(args) -> dict:
     import torch
     from ..inference.estimator import Detection, PoseEstimator
     from ..inference.runtime import configure_runtime, resolve_dtype
-    from ..models.embedded import embedded_run_dirs
+    from ..models.embedded import GEOMETRIC_NAME, embedded_model_installed
 
     threads = configure_runtime(args.threads)
-    meshes_dir, label, rgb, K, box, TCO_gt, scene = _lmo_scene(args.data)
+    meshes_dir, label, rgb, depth, K, box, TCO_gt, scene = _lmo_scene(args.data)
     model = args.model
     if model == "auto":
-        model = "default" if (embedded_run_dirs()[0] / "checkpoint.pth.tar").is_file() else "random"
+        model = "default" if embedded_model_installed() else "random"
+    settings = {} if args.n_refiner_iterations is None else {"n_refiner_iterations": args.n_refiner_iterations}
     est = PoseEstimator.create(meshes_dir, model=model, models_dir=args.models_dir, device=args.device,
                                labels=[label], dtype=args.dtype, num_threads=threads,
-                               so3_grid_size=args.so3_grid_size, n_refiner_iterations=args.n_refiner_iterations,
-                               compile=args.compile, coarse_run_dir=args.coarse_run_dir,
-                               refiner_run_dir=args.refiner_run_dir)
+                               so3_grid_size=args.so3_grid_size, compile=args.compile,
+                               coarse_run_dir=args.coarse_run_dir, refiner_run_dir=args.refiner_run_dir,
+                               use_depth=model == GEOMETRIC_NAME, **settings)
+    if not est.requires_depth:
+        depth = None   # the networks of an RGB model would not read it
+    refiner = getattr(est, "refiner_model", None)
     result = {"benchmark": "pipeline", "device": args.device, "scene": scene, "model": est.model_name,
-              "backbone": est.refiner_model.backbone_str, "threads": threads,
-              "dtype": "bf16" if resolve_dtype(args.dtype, args.device) is not None else "fp32",
+              "backbone": refiner.backbone_str if refiner is not None else None, "threads": threads,
+              "cpu": cpu_flags(),
+              "dtype": ("bf16" if resolve_dtype(args.dtype, args.device) is not None else "fp32")
+              if refiner is not None else None,
               "so3_grid_size": args.so3_grid_size, "compiled": bool(args.compile)}
     # Tracking: 1 refiner iteration (4 renders) + the coarse score (1 render), from a pose near GT.
     start = TCO_gt.copy()
@@ -81,21 +102,24 @@ def run(args) -> dict:
     times = []
     for i in range(args.track_steps + 3):
         t = time.perf_counter()
-        r = est.track(rgb, K, [(label, start)], n_refiner_iterations=1)[0]
+        r = est.track(rgb, K, [(label, start)], depth=depth, n_refiner_iterations=1)[0]
         if i >= 3:   # warm-up: first calls create the oneDNN kernels and GL buffers
             times.append(time.perf_counter() - t)
     result["track_iter_ms"] = round(1000 * statistics.median(times), 2)
     result["track_iter_ms_p90"] = round(1000 * float(np.percentile(times, 90)), 2)
     result["track_hz"] = round(1.0 / statistics.median(times), 1)
     if not args.skip_estimate:
-        est.estimate(rgb, K, [Detection(label, box)], n_refiner_iterations=1)   # warm-up
+        est.estimate(rgb, K, [Detection(label, box)], depth=depth, n_refiner_iterations=1)   # warm-up
         t = time.perf_counter()
-        r = est.estimate(rgb, K, [Detection(label, box)])[0]
+        r = est.estimate(rgb, K, [Detection(label, box)], depth=depth)[0]
         result["estimate_s"] = round(time.perf_counter() - t, 3)
         result["coarse_s"] = round(r.timings["coarse"], 3)
         result["refiner_s"] = round(r.timings["refiner"], 3)
-        result["scoring_s"] = round(r.timings["scoring"], 3)
+        if "scoring" in r.timings:
+            result["scoring_s"] = round(r.timings["scoring"], 3)
         err = np.linalg.norm(r.TCO[:3, 3] - TCO_gt[:3, 3])
         result["estimate_translation_error_m"] = round(float(err), 4)
+        cos = (np.trace(r.TCO[:3, :3].T @ TCO_gt[:3, :3]) - 1) / 2
+        result["estimate_rotation_error_deg"] = round(float(np.degrees(np.arccos(np.clip(cos, -1, 1)))), 2)
     result["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     return result

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from ..geometry.camera import K_crop_resize, boxes_from_uv, check_K, project_points
+from ..geometry.transforms import normalize_T
 from ..hypotheses import DEFAULT_SO3_GRID_SIZE, load_so3_grid, poses_from_boxes_autodepth
 from ..meshes import MeshDatabase, simplified_mesh
 from .depth_agreement import box_iou, depth_agreement, depth_shift, grid_masked_boxes, masked_boxes
@@ -226,6 +227,29 @@ class GeometricPoseEstimator:
         out[:, :3, 3] = TCO[:, :3, 3] * (new_z / TCO[:, 2, 3])[:, None]
         return out
 
+    def _align_to_box(self, TCO: torch.Tensor, label: str, box: torch.Tensor, K: torch.Tensor,
+                      hw: tuple[int, int]) -> torch.Tensor:
+        """Shift hypotheses [M, 4, 4] parallel to the image so that the box of their projected mesh fits the
+        detection box: centre on centre, or, where the detection box ends at the image border (a truncated
+        object), the edge on the other side on that box edge."""
+        H, W = hw
+        M = TCO.shape[0]
+        rend = self.project_boxes([label] * M, TCO, K)                              # [M, 4]
+        shifts = []
+        for lo, hi, size in ((0, 2, W), (1, 3, H)):
+            at_lo, at_hi = bool(box[lo] <= 1), bool(box[hi] >= size - 1)
+            if at_lo and not at_hi:
+                shifts.append(box[hi] - rend[:, hi])
+            elif at_hi and not at_lo:
+                shifts.append(box[lo] - rend[:, lo])
+            else:
+                shifts.append((box[lo] + box[hi]) / 2 - (rend[:, lo] + rend[:, hi]) / 2)
+        out = TCO.clone()
+        z = TCO[:, 2, 3]
+        out[:, 0, 3] += shifts[0] * z / K[0, 0]
+        out[:, 1, 3] += shifts[1] * z / K[1, 1]
+        return out
+
     def _coarse(self, label: str, box, depth: np.ndarray, K: np.ndarray, grid: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor, _Crop, int]:
         """Scores [M] and depth-corrected poses [M, 4, 4] of every grid rotation; the crop; valid depth
@@ -239,6 +263,7 @@ class GeometricPoseEstimator:
         TCO = poses_from_boxes_autodepth(box_t[None].expand(M, 4), points.expand(M, -1, -1),
                                          K_t[None].expand(M, 3, 3), grid)
         TCO = self._place_at_depth(TCO, label, depth, box, K)
+        TCO = self._align_to_box(TCO, label, box_t, K_t, depth.shape)
         crop = self._crop(box, K)
         observed = self._sample(depth, crop)
         in_box = (crop.u >= box_t[0]) & (crop.u < box_t[2]) & (crop.v >= box_t[1]) & (crop.v < box_t[3])
@@ -251,7 +276,10 @@ class GeometricPoseEstimator:
         shift = depth_shift(rendered, observed, window=max(2 * tau, 0.02))
         rendered = torch.where(rendered > 0, rendered + shift[:, None], rendered)
         agreement = depth_agreement(rendered, observed, tau)
-        visible_boxes = grid_masked_boxes(agreement.visible.reshape(M, h, w), crop.cols, crop.rows, crop.pixel / 2)
+        H, W = depth.shape
+        in_view = ((crop.u >= -0.5) & (crop.u < W - 0.5) & (crop.v >= -0.5) & (crop.v < H - 0.5))
+        visible = (agreement.visible & in_view).reshape(M, h, w)    # the silhouette the camera could see
+        visible_boxes = grid_masked_boxes(visible, crop.cols, crop.rows, crop.pixel / 2)
         iou = box_iou(visible_boxes, in_image)
         z = TCO[:, 2, 3]
         TCO[:, :3, 3] *= ((z + shift).clamp_min(0.05) / z)[:, None]
@@ -361,7 +389,7 @@ class GeometricPoseEstimator:
                     final = final[keep]
             best = int(torch.sort(final, descending=True, stable=True).indices[0])
             r = results[i]
-            r.TCO = TCO_k[best].numpy()
+            r.TCO = normalize_T(TCO_k[best].double()).numpy()
             r.score = float(final[best])
             r.coarse_score = float(scores[top[best]])
             r.timings = {"coarse": t_coarse, "refiner": time.perf_counter() - t}
@@ -418,7 +446,7 @@ class GeometricPoseEstimator:
         total = time.perf_counter() - t0
         for j, i in enumerate(keep):
             r = results[i]
-            r.TCO = refined[j].numpy()
+            r.TCO = normalize_T(refined[j].double()).numpy()
             r.score = r.coarse_score = float(scores[j])
             r.box = tuple(float(v) for v in new_boxes[j])
             r.timings = {"refiner": total, "scoring": 0.0, "total": total}

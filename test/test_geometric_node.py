@@ -1,0 +1,94 @@
+"""The installed node with the training-free geometric model on the bundled example (colour + depth over
+real DDS, its own process): real poses from the first frame, tracking, recovery after ~/reset; and the
+node refusing to start it without depth."""
+import random
+import subprocess
+
+import numpy as np
+import pytest
+
+from megapose_core.examples import bundled_example
+from megapose_core.models.embedded import embedded_model_installed
+from megapose_ros.client import PoseNodeClient, PoseNodeProcess, ros_process_env
+from ros_helpers import REPO
+
+NODE_EXE = REPO / "install" / "megapose_ros" / "lib" / "megapose_ros" / "pose_node"
+WAIT_S = 90.0
+
+
+def _errors(result, frame):
+    """{label: (translation error mm, rotation error deg)} of a node output against the example's GT."""
+    gt = {o["label"]: np.asarray(o["TCO"]) for o in frame["objects"]}
+    out = {}
+    for o in result.objects:
+        T = np.asarray(o["TCO"])
+        cos = (np.trace(T[:3, :3].T @ gt[o["label"]][:3, :3]) - 1) / 2
+        out[o["label"]] = (1000 * np.linalg.norm(T[:3, 3] - gt[o["label"]][:3, 3]),
+                           float(np.degrees(np.arccos(np.clip(cos, -1, 1)))))
+    return out
+
+
+@pytest.mark.timeout(240)
+def test_node_geometric_estimates_tracks_and_recovers_after_reset(tmp_path):
+    assert NODE_EXE.is_file(), "run `bash scripts/setup.sh` (colcon build) first"
+    ex = bundled_example()
+    labels = [o["label"] for o in ex.frames[0]["objects"]]
+    domain = random.randint(100, 199)
+    # model:=default: while no trained default is installed, the node runs 'geometric' and says so.
+    params = {"meshes_dir": str(ex.meshes_dir), "model": "default", "use_depth": True, "mode": "track",
+              "so3_grid_size": 72, "reliable_qos": True, "diagnostics_period_s": 0.2,
+              "detections_wall_timeout_s": 0.3}   # a frame sent without boxes goes on without them
+    node = PoseNodeProcess(params, ros_process_env(domain), executable=NODE_EXE, log_path=tmp_path / "node.log")
+    try:
+        with PoseNodeClient(domain, reliable=True, use_depth=True) as client:
+            assert client.wait_ready(WAIT_S) == "ready", (client.diagnostics, node.log_text()[-2000:])
+            if not embedded_model_installed():
+                assert client.diagnostics["model"] == "geometric"
+                assert "geometric" in client.diagnostics["model_note"]
+                assert "runs the training-free RGB-D model 'geometric'" in node.log_text()
+            stamp = 1_700_000_000 * 1_000_000_000
+
+            def send(i, with_boxes=True):
+                nonlocal stamp
+                stamp += 100_000_000
+                boxes = [(o["label"], tuple(float(v) for v in o["bbox_obj"]), 1.0)
+                         for o in ex.frames[i]["objects"]] if with_boxes else None
+                client.publish_frame(stamp, ex.frame_rgb(i), ex.K, boxes, depth=ex.frame_depth(i),
+                                     frame_id="camera_optical")
+                result = client.wait_frame(stamp, WAIT_S)
+                assert result is not None, (i, client.diagnostics, node.log_text()[-2000:])
+                assert sorted(o["label"] for o in result.objects) == sorted(labels)
+                for label, (e_t, e_r) in _errors(result, ex.frames[i]).items():
+                    assert e_t < 5 and e_r < 3, (i, label, e_t, e_r)
+                for o in result.objects:
+                    assert 0.3 < o["score"] <= 1.0
+                return {o["label"]: o["id"] for o in result.objects}
+
+            def steps():
+                v = client.wait_diagnostics(lambda v: v.get("last_frame_stamp_ns") == str(stamp), 10.0)
+                assert v is not None, client.diagnostics
+                return int(v["estimate_steps"]), int(v["track_steps"])
+
+            ids = send(0)
+            assert steps() == (1, 0)
+            assert send(1) == ids and send(2, with_boxes=False) == ids     # tracked, with and without boxes
+            assert steps() == (1, 2)
+            assert client.reset()
+            new_ids = send(3)                                              # estimated again from the boxes
+            assert steps() == (2, 2) and set(new_ids.values()).isdisjoint(ids.values())
+            assert send(4) == new_ids and steps() == (2, 3)
+    finally:
+        code, _ = node.stop()
+    assert code == 0, node.log_text()[-3000:]
+    assert "Traceback" not in node.log_text()
+
+
+@pytest.mark.timeout(60)
+def test_node_refuses_geometric_without_depth(tmp_path):
+    ex = bundled_example()
+    domain = random.randint(100, 199)
+    proc = subprocess.run([str(NODE_EXE), "--ros-args", "-p", f"meshes_dir:={ex.meshes_dir}", "-p",
+                           "model:=geometric", "-p", "use_depth:=false"], env=ros_process_env(domain),
+                          capture_output=True, text=True, timeout=50)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert "use_depth:=true" in proc.stdout + proc.stderr
