@@ -37,3 +37,20 @@ def test_run_reports_bad_input(tmp_path, lmo_dir, capsys):
     assert "no RGB file" in capsys.readouterr().err
     assert eval_main(["run", "--bop-dir", str(lmo_dir), "--scene", "2", "--images", "3", "--out", str(tmp_path),
                       "--model", "random", "--detections", str(tmp_path / "none.json")]) == 2
+
+
+def test_geometric_model_on_lmo_image3_real_depth(tmp_path, lmo_dir, capsys):
+    """The issue's command: GT boxes, the training-free model, the image's Kinect depth; BOP19 AR with VSD."""
+    out = tmp_path / "geometric"
+    rc = eval_main(["run", "--bop-dir", str(lmo_dir), "--scene", "2", "--images", "3", "--detections", "gt",
+                    "--model", "geometric", "--depth", "--out", str(out), "--json", "--no-overlays"])
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    print(summary)
+    assert summary["model"] == "geometric" and summary["n_targets_vsd"] == summary["n_targets"] == 8
+    assert summary["n_skipped_detections"] == 0
+    assert summary["ar"] >= 0.5 and summary["ar_vsd"] > 0 and summary["ar_mssd"] > 0 and summary["ar_mspd"] > 0
+    # Without --depth the geometric model refuses to start, with the reason.
+    assert eval_main(["run", "--bop-dir", str(lmo_dir), "--scene", "2", "--images", "3", "--out", str(tmp_path),
+                      "--model", "geometric"]) == 2
+    assert "needs depth" in capsys.readouterr().err

@@ -162,7 +162,9 @@ def _add_run_args(p: argparse.ArgumentParser):
     p.add_argument("--gt-box", default="visib", choices=["visib", "obj"],
                    help="with --detections gt: the modal (visible, what detectors give) or the amodal box")
     p.add_argument("--out", type=Path, required=True, help="folder for results.csv, overlays/ and the scores")
-    p.add_argument("--model", default="default", help="'default' (embedded), 'random', or an official name")
+    p.add_argument("--model", default="default",
+                   help="'default' (embedded; with --depth and none installed: 'geometric'), 'geometric' "
+                        "(training-free RGB-D, needs --depth), 'random', or an official name")
     p.add_argument("--models-dir", default=None, help="folder of the official run folders")
     p.add_argument("--coarse-run-dir", default=None)
     p.add_argument("--refiner-run-dir", default=None)
@@ -316,11 +318,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from megapose_core.evaluation import BopDataError
+    from megapose_core.inference.geometric import DepthRequired
+    from megapose_core.models.embedded import EmbeddedModelMissing
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return COMMANDS[args.command][1](args)
-    except BopDataError as exc:
+    except (BopDataError, DepthRequired, EmbeddedModelMissing) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
 

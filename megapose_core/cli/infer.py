@@ -59,7 +59,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="megapose-infer", description=__doc__.splitlines()[0])
     parser.add_argument("example_dir", type=Path)
     parser.add_argument("--model", default="default",
-                        help="'default' (embedded), 'random' (smoke test), or an official megapose-1.0-* name")
+                        help="'default' (embedded; with --depth and none installed: 'geometric'), 'geometric' "
+                             "(training-free RGB-D, needs --depth), 'random' (smoke test), or an official "
+                             "megapose-1.0-* name")
     parser.add_argument("--models-dir", type=Path, default=None, help="folder of the official run folders")
     parser.add_argument("--coarse-run-dir", type=Path, default=None, help="a coarse training run folder")
     parser.add_argument("--refiner-run-dir", type=Path, default=None, help="a refiner training run folder")
@@ -90,11 +92,17 @@ def main(argv: list[str] | None = None) -> int:
         print("megapose-infer: give both --coarse-run-dir and --refiner-run-dir", file=sys.stderr)
         return 2
     # Run folders, when given, replace --model (PoseEstimator.create).
-    estimator = PoseEstimator.create(example_dir / "meshes", mesh_units=args.mesh_units, model=args.model,
-                                     models_dir=args.models_dir, device=args.device, use_depth=args.depth,
-                                     dtype=args.dtype, num_threads=args.threads,
-                                     coarse_run_dir=args.coarse_run_dir, refiner_run_dir=args.refiner_run_dir,
-                                     **settings)
+    from ..inference.geometric import DepthRequired
+    from ..models.embedded import EmbeddedModelMissing
+    try:
+        estimator = PoseEstimator.create(example_dir / "meshes", mesh_units=args.mesh_units, model=args.model,
+                                         models_dir=args.models_dir, device=args.device, use_depth=args.depth,
+                                         dtype=args.dtype, num_threads=args.threads,
+                                         coarse_run_dir=args.coarse_run_dir, refiner_run_dir=args.refiner_run_dir,
+                                         **settings)
+    except (DepthRequired, EmbeddedModelMissing) as exc:
+        print(f"megapose-infer: {exc}", file=sys.stderr)
+        return 2
     print(f"[megapose-infer] model {estimator.model_name}, {len(detections)} detection(s), "
           f"loaded in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
     results = estimator.estimate(rgb, K, detections, depth=depth)
