@@ -165,7 +165,7 @@ class GeometricPoseEstimator:
     # -- inputs ------------------------------------------------------------------------------------
     @staticmethod
     def _inputs(rgb: np.ndarray, K: np.ndarray, depth: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        """(depth [H, W] float32 metres with 0 for missing, K [3, 3] float64); checks shapes."""
+        """(depth [H, W] float32 metres, K [3, 3] float64); checks shapes."""
         rgb = np.asarray(rgb)
         if rgb.ndim != 3 or rgb.shape[2] != 3:
             raise ValueError(f"rgb must be an [H, W, 3] image, got {rgb.shape}")
@@ -177,9 +177,9 @@ class GeometricPoseEstimator:
             raise ValueError(f"depth must be [H, W] = {list(rgb.shape[:2])} like the image, got {list(depth.shape)}")
         K_t = torch.as_tensor(np.asarray(K, dtype=np.float32)).reshape(1, 3, 3)
         check_K(K_t)
-        depth = depth.astype(np.float32)
-        depth = np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(0))
-        return depth, np.asarray(K, dtype=np.float64).reshape(3, 3)
+        # Not sanitised here (a full-image pass per frame): every reader treats 0, NaN, inf and negative
+        # values as "no measurement" (``_valid``, ``observed_at``).
+        return np.asarray(depth, dtype=np.float32), np.asarray(K, dtype=np.float64).reshape(3, 3)
 
     def _crop(self, box: Sequence[float], K: np.ndarray) -> _Crop:
         """Crop of ``box`` (x1, y1, x2, y2) with the margin and the aspect of ``crop_hw``."""
@@ -203,7 +203,7 @@ class GeometricPoseEstimator:
         vi = torch.round(crop.v).long()
         inside = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
         out = torch.zeros(ui.shape[0], dtype=torch.float32)
-        out[inside] = torch.from_numpy(depth[vi[inside].numpy(), ui[inside].numpy()].astype(np.float32))
+        out[inside] = torch.from_numpy(_valid(depth[vi[inside].numpy(), ui[inside].numpy()]))
         return out
 
     # -- stages ------------------------------------------------------------------------------------
@@ -215,7 +215,7 @@ class GeometricPoseEstimator:
         cx, cy, hw, hh = (x1 + x2) / 2, (y1 + y2) / 2, (x2 - x1) * 0.35, (y2 - y1) * 0.35
         region = depth[max(0, int(cy - hh)):min(H, int(np.ceil(cy + hh)) + 1),
                        max(0, int(cx - hw)):min(W, int(np.ceil(cx + hw)) + 1)]
-        valid = region[region > 0]
+        valid = region[_valid(region) > 0]
         if valid.size < self.settings.min_box_depth_pixels:
             return TCO
         z_ref = float(np.median(valid))
@@ -456,6 +456,12 @@ class GeometricPoseEstimator:
         """[B, 4] boxes of the projected mesh points at poses TCO [B, 4, 4] with K [3, 3]."""
         points = self.mesh_db.sample_points(list(labels), N_POINTS)
         return boxes_from_uv(project_points(points, K[None].expand(len(labels), 3, 3), TCO.float()))
+
+
+def _valid(depth: np.ndarray) -> np.ndarray:
+    """float32 copy of depth values with every invalid one (0, NaN, inf, negative) set to 0."""
+    depth = np.asarray(depth, dtype=np.float32)
+    return np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(0))
 
 
 def _clip_box(box: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:

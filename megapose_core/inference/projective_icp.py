@@ -18,6 +18,9 @@ import numpy as np
 
 MAX_SOURCE_POINTS = 2000
 MIN_MATCHES = 30
+MIN_ITERATIONS = 3             # before a negligible step may end the iterations early
+CONVERGED_RAD = 2e-4           # a step below this rotation (~0.01°) and ...
+CONVERGED_M = 1e-4             # ... this translation (0.1 mm) is negligible
 MAX_STEP_RAD = np.radians(10.0)   # largest rotation of one Gauss-Newton step
 NORMAL_MAX_DEPTH_STEP = 0.02   # m between the two neighbours of a pixel: larger is a depth edge (no normal)
 
@@ -50,30 +53,32 @@ class AlignResult:
 def surface_from_depth(depth: np.ndarray, K: np.ndarray) -> SurfaceSamples:
     """Back-project a rendered depth map [h, w] (metres, 0 = background) seen with K [3, 3]; normals from
     the two neighbours of each pixel along u and v (none across depth edges or the silhouette)."""
-    depth = np.asarray(depth, dtype=np.float64)
+    depth = np.asarray(depth, dtype=np.float32)
     h, w = depth.shape
-    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    grid = np.stack(((u - K[0, 2]) * depth / K[0, 0], (v - K[1, 2]) * depth / K[1, 1], depth), -1)
-    on = depth > 0
-    pad_z = np.pad(depth, 1)
-    pad_p = np.pad(grid, ((1, 1), (1, 1), (0, 0)))
-    left, right = pad_z[1:-1, :-2], pad_z[1:-1, 2:]
-    up, down = pad_z[:-2, 1:-1], pad_z[2:, 1:-1]
-    du = pad_p[1:-1, 2:] - pad_p[1:-1, :-2]
-    dv = pad_p[2:, 1:-1] - pad_p[:-2, 1:-1]
-    ok = (on & (left > 0) & (right > 0) & (up > 0) & (down > 0)
-          & (np.abs(right - left) < NORMAL_MAX_DEPTH_STEP) & (np.abs(down - up) < NORMAL_MAX_DEPTH_STEP))
+    pad = np.pad(depth, 1)
+    v, u = np.nonzero(depth > 0)
+    z = depth[v, u].astype(np.float64)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    points = np.stack(((u - cx) * z / fx, (v - cy) * z / fy, z), -1)
+    zl, zr = pad[v + 1, u].astype(np.float64), pad[v + 1, u + 2].astype(np.float64)
+    zu, zd = pad[v, u + 1].astype(np.float64), pad[v + 2, u + 1].astype(np.float64)
+    ok = ((zl > 0) & (zr > 0) & (zu > 0) & (zd > 0)
+          & (np.abs(zr - zl) < NORMAL_MAX_DEPTH_STEP) & (np.abs(zd - zu) < NORMAL_MAX_DEPTH_STEP))
+    # Tangents: differences of the back-projected neighbours along u and along v.
+    du = np.stack((((u + 1 - cx) * zr - (u - 1 - cx) * zl) / fx, (v - cy) * (zr - zl) / fy, zr - zl), -1)
+    dv = np.stack(((u - cx) * (zd - zu) / fx, ((v + 1 - cy) * zd - (v - 1 - cy) * zu) / fy, zd - zu), -1)
     n = np.cross(du, dv)
     norm = np.linalg.norm(n, axis=-1, keepdims=True)
-    ok &= norm[..., 0] > 1e-12
-    n = np.where(ok[..., None], n / np.maximum(norm, 1e-12), 0.0)
-    n = np.where(((n * grid).sum(-1) > 0)[..., None], -n, n)          # towards the camera
-    return SurfaceSamples(grid[on], n[on], ok[on])
+    ok &= norm[:, 0] > 1e-12
+    n = np.where(ok[:, None], n / np.maximum(norm, 1e-12), 0.0)
+    n = np.where(((n * points).sum(-1) > 0)[:, None], -n, n)          # towards the camera
+    return SurfaceSamples(points, n, ok)
 
 
 def observed_at(points: np.ndarray, depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Observed depth under each camera-frame point [N, 3]: (depth [N] metres, 0 where the point is behind
-    the camera, outside the image or unmeasured; pixel u [N] and v [N], int, clipped to the image)."""
+    the camera, outside the image or unmeasured — 0, NaN, inf or negative in ``depth``; pixel u [N] and
+    v [N], int, clipped to the image)."""
     H, W = depth.shape
     z = points[:, 2]
     front = z > 1e-6
@@ -83,7 +88,8 @@ def observed_at(points: np.ndarray, depth: np.ndarray, K: np.ndarray) -> tuple[n
     inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
     u = np.clip(u, 0, W - 1).astype(np.int64)
     v = np.clip(v, 0, H - 1).astype(np.int64)
-    return np.where(inside, depth[v, u], 0.0), u, v
+    o = depth[v, u].astype(np.float64)
+    return np.where(inside & np.isfinite(o) & (o > 0), o, 0.0), u, v
 
 
 def _twist_to_T(x: np.ndarray) -> np.ndarray:
@@ -109,7 +115,7 @@ def align_to_depth(samples: SurfaceSamples, depth: np.ndarray, K: np.ndarray, ga
         depth: [H, W] observed depth (metres, 0 = missing); K: [3, 3] of that image.
         gate_start, gate_end: largest |observed − point| depth gap (m) of a match, shrinking
             geometrically from the first to the last iteration.
-        n_iterations: Gauss-Newton steps (fewer when the update becomes negligible).
+        n_iterations: Gauss-Newton steps (fewer when a step after the third is negligible).
         huber: Huber threshold of the residual (m); default gate / 3 at each iteration.
 
     Returns:
@@ -154,6 +160,6 @@ def align_to_depth(samples: SurfaceSamples, depth: np.ndarray, K: np.ndarray, ga
         step = _twist_to_T(x)
         step[:3, 3] += c - step[:3, :3] @ c
         T = step @ T
-        if np.linalg.norm(x[:3]) < 1e-5 and np.linalg.norm(x[3:]) < 1e-5 and gate <= gates[-1] * 1.0001:
+        if it >= MIN_ITERATIONS and np.linalg.norm(x[:3]) < CONVERGED_RAD and np.linalg.norm(x[3:]) < CONVERGED_M:
             break
     return AlignResult(T=T, n_matches=n_matches, rms=rms, iterations=it)
