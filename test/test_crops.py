@@ -1,68 +1,104 @@
-"""Crop boxes, crop intrinsics and RoI-align crops against the official MegaPose outputs."""
+"""Crop boxes, crop intrinsics and RoI-align crops against the official MegaPose outputs.
+
+Every input (image, object, poses, K) comes from the golden file's own records, and every tolerance is a
+float32 bound computed from those inputs (``float32_bounds``), so the tests hold on any golden set made
+by the same official-code script.
+"""
+import json
+
 import cv2
 import numpy as np
 import pytest
 import torch
 
+from float32_bounds import K_crop_tol, crop_box_tol, projection_tol, roi_align_tol, rotation_tol
 from megapose_core.geometry.camera import K_crop_resize, check_boxes, check_K, check_poses
-from megapose_core.geometry.crops import crop_boxes, crop_geometry, crop_rgbd, roi_align
+from megapose_core.geometry.crops import DEPTH_VALID_MIN, crop_boxes, crop_geometry, crop_rgbd, roi_align
 from megapose_core.geometry.transforms import normalize_T
 from megapose_core.meshes import MeshDatabase
 
+SCENE = "test/000002"   # the golden README: LM-O scene 000002
+IMAGE_HW = (480, 640)
 
-def rel_err(a, b, floor=1e-3):
-    return float(np.max(np.abs(np.asarray(a) - b) / (np.abs(b) + floor)))
+
+def lmo_image(lmo_dir, image_id: int):
+    """([3, H, W] RGB in [0, 1], [H, W] depth metres) of an LM-O image of the golden scene."""
+    scene = lmo_dir / SCENE
+    rgb = cv2.imread(str(scene / "rgb" / f"{image_id:06d}.png"))[:, :, ::-1].copy()
+    depth_scale = json.loads((scene / "scene_camera.json").read_text())[str(image_id)].get("depth_scale", 1.0)
+    depth = cv2.imread(str(scene / "depth" / f"{image_id:06d}.png"), cv2.IMREAD_UNCHANGED).astype(np.float32)
+    return torch.from_numpy(rgb).permute(2, 0, 1).float() / 255, torch.from_numpy(depth * depth_scale / 1000)
 
 
-@pytest.fixture(scope="module")
-def image_3(lmo_dir):
-    rgb = cv2.imread(str(lmo_dir / "test/000002/rgb/000003.png"))[:, :, ::-1].copy()
-    depth = cv2.imread(str(lmo_dir / "test/000002/depth/000003.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
-    return torch.from_numpy(rgb).permute(2, 0, 1).float() / 255, torch.from_numpy(depth)
+def leaves_image(boxes: np.ndarray) -> np.ndarray:
+    """[B] bool: the box is not inside the image."""
+    H, W = IMAGE_HW
+    return (boxes[:, 0] < 0) | (boxes[:, 1] < 0) | (boxes[:, 2] > W) | (boxes[:, 3] > H)
+
+
+def check_crop_geometry(geo, K, TCO_ref, points, ref_center_uv, ref_boxes_rend, ref_boxes_crop, ref_K_crop):
+    """Our crop geometry against the official one, within the float32 bounds of these inputs."""
+    uv_tol = projection_tol(points, TCO_ref, K)
+    box_tol = crop_box_tol(uv_tol, ref_boxes_crop.astype(np.float64))
+    k_tol = K_crop_tol(K, ref_boxes_crop.astype(np.float64), box_tol)
+    assert (np.abs(geo.center_uv.numpy() - ref_center_uv) <= uv_tol[:, None]).all()
+    assert (np.abs(geo.boxes_rend.numpy() - ref_boxes_rend) <= uv_tol[:, None]).all()
+    assert (np.abs(geo.boxes_crop.numpy() - ref_boxes_crop) <= box_tol[:, None]).all()
+    assert (np.abs(geo.K_crop.numpy() - ref_K_crop) <= k_tol).all()
+    return box_tol
 
 
 @pytest.mark.parametrize("prefix", ["rgb", "rgbd"])
 def test_crop_geometry_all_10_poses(golden, lmo_dir, prefix):
-    """GT, perturbed, out-of-image (7), close (8) and far (9) poses: boxes, centres and K_crop."""
+    """GT, perturbed, out-of-image, close and far poses: boxes, centres and K_crop."""
     g = golden("crops")
     label = f"obj_{int(g[prefix + '_obj_id']):06d}"
     db = MeshDatabase.from_folder(lmo_dir / "models", labels=[label])
     points = db.sample_points([label], 2000)
     assert np.array_equal(points[0].numpy(), g[prefix + "_points_2000"])
     TCO = normalize_T(torch.from_numpy(g[prefix + "_TCO_raw"]))
-    assert np.abs(TCO.numpy() - g[prefix + "_TCO_input"]).max() < 1e-6
-    K = torch.from_numpy(g[prefix + "_K"])[None].repeat(10, 1, 1)
-    geo = crop_geometry(K, TCO, points.repeat(10, 1, 1), (480, 640))
-    assert rel_err(geo.center_uv.numpy(), g[prefix + "_center_uv"]) < 1e-5
-    assert rel_err(geo.boxes_rend.numpy(), g[prefix + "_boxes_rend"]) < 1e-5
-    assert rel_err(geo.boxes_crop.numpy(), g[prefix + "_boxes_crop"]) < 1e-5
-    assert rel_err(geo.K_crop.numpy(), g[prefix + "_K_crop"]) < 1e-5
-    # Crop 7 leaves the image: boxes are neither rounded nor clamped.
-    x1, y1, x2, y2 = geo.boxes_crop[7].tolist()
-    assert x1 < 0 or y1 < 0 or x2 > 640 or y2 > 480
+    assert np.abs(TCO.numpy() - g[prefix + "_TCO_input"]).max() <= rotation_tol()
+    n = len(TCO)
+    K = torch.from_numpy(g[prefix + "_K"])[None].repeat(n, 1, 1)
+    geo = crop_geometry(K, TCO, points.repeat(n, 1, 1), IMAGE_HW)
+    check_crop_geometry(geo, g[prefix + "_K"].astype(np.float64), g[prefix + "_TCO_input"], g[prefix + "_points_2000"],
+                        g[prefix + "_center_uv"], g[prefix + "_boxes_rend"], g[prefix + "_boxes_crop"],
+                        g[prefix + "_K_crop"])
+    # Crop boxes that leave the image (the script places some poses so) are neither rounded nor clamped:
+    # ours leave it exactly where the official ones do.
+    assert np.array_equal(leaves_image(geo.boxes_crop.numpy()), leaves_image(g[prefix + "_boxes_crop"]))
 
 
-def test_rgb_crops_match_roi_align(golden, image_3):
+def test_rgb_crops_match_roi_align(golden, lmo_dir):
     g = golden("crops")
-    rgb, _ = image_3
-    crops = crop_rgbd(rgb[None], torch.from_numpy(g["rgb_boxes_crop"]))
-    assert crops.shape == (10, 3, 240, 320)
-    assert np.abs(crops.numpy() - g["rgb_rgb_crop"]).max() < 1e-4
+    rgb, _ = lmo_image(lmo_dir, int(g["rgb_image_id"]))
+    boxes = g["rgb_boxes_crop"]
+    crops = crop_rgbd(rgb[None], torch.from_numpy(boxes))
+    assert crops.shape == (len(boxes), 3, 240, 320)
+    assert np.abs(crops.numpy() - g["rgb_rgb_crop"]).max() <= roi_align_tol(rgb.numpy(), boxes)
 
 
-def test_depth_crops_and_validity_rule(golden, image_3):
+def test_depth_crops_and_validity_rule(golden, lmo_dir):
     g = golden("crops")
-    rgb, depth = image_3
-    assert float((depth > 0).float().mean()) == pytest.approx(float(g["rgbd_depth_image_m_nonzero_frac"]), abs=1e-6)
+    rgb, depth = lmo_image(lmo_dir, int(g["rgbd_image_id"]))
+    n_pixels = depth.numel()
+    # A fraction of pixel counts: exact up to the float32 division (one rounding) of the official code.
+    assert float((depth > 0).float().mean()) == pytest.approx(float(g["rgbd_depth_image_m_nonzero_frac"]),
+                                                              abs=1 / n_pixels)
     rgbd = torch.cat((rgb, depth[None]), 0)[None]
-    boxes = torch.from_numpy(g["rgbd_boxes_crop"])
-    crops = crop_rgbd(rgbd, boxes)
-    assert np.abs(crops[:, :3].numpy() - g["rgb_rgb_crop"]).max() < 1e-4
-    assert np.abs(crops[:, 3].numpy() - g["rgbd_depth_crop"]).max() < 1e-4
-    valid = roi_align((depth > 0).float()[None, None], boxes)[:, 0]
-    assert np.abs(valid.numpy() - g["rgbd_depth_valid_roi"]).max() < 1e-4
+    boxes = g["rgbd_boxes_crop"]
+    crops = crop_rgbd(rgbd, torch.from_numpy(boxes))
+    assert np.abs(crops[:, :3].numpy() - g["rgb_rgb_crop"]).max() <= roi_align_tol(rgb.numpy(), boxes)
+    valid = roi_align((depth > 0).float()[None, None], torch.from_numpy(boxes))[:, 0].numpy()
+    valid_tol = roi_align_tol((depth > 0).float().numpy(), boxes)
+    assert np.abs(valid - g["rgbd_depth_valid_roi"]).max() <= valid_tol
+    # Depth is compared where both codes take the same side of the validity threshold; a pixel whose
+    # validity lies within the bound of it may fall either way.
+    decided = np.abs(g["rgbd_depth_valid_roi"] - DEPTH_VALID_MIN) > valid_tol
+    depth_tol = roi_align_tol(depth.numpy(), boxes)
+    assert (np.abs(crops[:, 3].numpy() - g["rgbd_depth_crop"])[decided] <= depth_tol).all()
     # Pixels with interpolated validity < 0.99 carry no depth.
-    assert (crops[:, 3][valid < 0.99] == 0).all()
+    assert (crops[:, 3].numpy()[valid < DEPTH_VALID_MIN] == 0).all()
 
 
 def test_roi_align_per_image_indices():
@@ -76,17 +112,21 @@ def test_roi_align_per_image_indices():
 
 
 def test_multi_object_crop_boxes(golden, lmo_dir):
-    """With all 8 LM-O objects in the database the padded 2000-point samples change the boxes."""
+    """With all the image's objects in the database the padded 2000-point samples change the boxes."""
     g = golden("crops")
     db = MeshDatabase.from_folder(lmo_dir / "models", labels=[f"obj_{i:06d}" for i in g["mo_db_obj_ids"]])
     labels = [f"obj_{i:06d}" for i in g["mo_obj_ids"]]
     points = db.sample_points(labels, 2000)
     assert np.array_equal(points.numpy(), g["mo_points_2000"])
-    K = torch.from_numpy(g["rgb_K"])[None].repeat(len(labels), 1, 1)
-    geo = crop_geometry(K, torch.from_numpy(g["mo_TCO_input"]), points, (480, 640))
-    assert rel_err(geo.boxes_rend.numpy(), g["mo_boxes_rend"]) < 1e-5
-    assert rel_err(geo.boxes_crop.numpy(), g["mo_boxes_crop"]) < 1e-5
-    assert rel_err(geo.K_crop.numpy(), g["mo_K_crop"]) < 1e-5
+    K_image = g["rgb_K"] if int(g["mo_image_id"]) == int(g["rgb_image_id"]) else None
+    assert K_image is not None, "the multi-object block is of another image than the rgb block (no K recorded)"
+    K = torch.from_numpy(K_image)[None].repeat(len(labels), 1, 1)
+    geo = crop_geometry(K, torch.from_numpy(g["mo_TCO_input"]), points, IMAGE_HW)
+    uv_tol = projection_tol(g["mo_points_2000"], g["mo_TCO_input"], K_image)
+    box_tol = crop_box_tol(uv_tol, g["mo_boxes_crop"].astype(np.float64))
+    assert (np.abs(geo.boxes_rend.numpy() - g["mo_boxes_rend"]) <= uv_tol[:, None]).all()
+    assert (np.abs(geo.boxes_crop.numpy() - g["mo_boxes_crop"]) <= box_tol[:, None]).all()
+    assert (np.abs(geo.K_crop.numpy() - g["mo_K_crop"]) <= K_crop_tol(K_image, g["mo_boxes_crop"], box_tol)).all()
 
 
 def test_crop_box_rule_aspect():

@@ -5,21 +5,18 @@ import numpy as np
 import pytest
 import torch
 
+from float32_bounds import pose_update_tol, rotation_tol
 from megapose_core.geometry.rotations import (ortho6d_to_rotmat, quat_to_rotmat, rotation_angle,
                                               rotmat_to_ortho6d, rotmat_to_quat, rotvec_to_rotmat)
 from megapose_core.geometry.transforms import (apply_refiner_output, invert_T, make_T, normalize_T,
                                                pose_update_with_reference_point, transform_points)
 
 
-def rel_err(a, b, floor=1e-6):
-    return float(np.max(np.abs(np.asarray(a) - b) / (np.abs(b) + floor)))
-
-
 def test_ortho6d_matches_official(golden):
     g = golden("rotations")
     R32 = ortho6d_to_rotmat(torch.from_numpy(g["ortho6d_in"])).numpy()
     R64 = ortho6d_to_rotmat(torch.from_numpy(g["ortho6d_in"]).double()).numpy()
-    assert np.abs(R32 - g["R_out"]).max() < 1e-6
+    assert np.abs(R32 - g["R_out"]).max() <= rotation_tol()
     assert np.abs(R64 - g["R_out_f64"]).max() < 1e-12
     # Columns are orthonormal and right-handed.
     assert np.allclose(R64 @ R64.transpose(0, 2, 1), np.eye(3), atol=1e-12)
@@ -28,21 +25,25 @@ def test_ortho6d_matches_official(golden):
 
 def test_normalize_T_matches_official(golden):
     g = golden("rotations")
-    assert np.abs(normalize_T(torch.from_numpy(g["T_in"])).numpy() - g["T_normalized"]).max() < 1e-6
+    T = normalize_T(torch.from_numpy(g["T_in"])).numpy()
+    assert np.abs(T[..., :3, :3] - g["T_normalized"][..., :3, :3]).max() <= rotation_tol()
+    assert np.array_equal(T[..., :3, 3], g["T_normalized"][..., :3, 3])   # the translation is copied
     assert np.abs(normalize_T(torch.from_numpy(g["T_in"]).double()).numpy() - g["T_normalized_f64"]).max() < 1e-12
 
 
 def test_pose_update_matches_official(golden):
     g = golden("pose_update")
     TCO_in = normalize_T(torch.from_numpy(g["TCO_raw"]))
-    assert np.abs(TCO_in.numpy() - g["TCO_in"]).max() < 1e-6
+    assert np.abs(TCO_in.numpy() - g["TCO_in"]).max() <= rotation_tol()
     net_out = torch.from_numpy(g["net_out"])
     dR = ortho6d_to_rotmat(net_out[:, :6])
-    assert np.abs(dR.numpy() - g["dR"]).max() < 1e-6
+    assert np.abs(dR.numpy() - g["dR"]).max() <= rotation_tol()
     out = apply_refiner_output(TCO_in, torch.from_numpy(g["K_crop"]), net_out, torch.from_numpy(g["tCR"]))
-    assert rel_err(out.numpy(), g["TCO_out"]) < 1e-5
-    # Row 0 is the exact identity update.
-    assert np.allclose(out[0].numpy(), g["TCO_in"][0], atol=1e-6)
+    tol = pose_update_tol(g["TCO_in"], g["K_crop"], g["net_out"], g["tCR"])
+    assert (np.abs(out.numpy() - g["TCO_out"]) <= tol).all()
+    # An identity output (the script's row 0) leaves the pose as it was, up to the same bound.
+    identity = np.flatnonzero(np.all(g["net_out"] == [1, 0, 0, 0, 1, 0, 0, 0, 1], axis=1))
+    assert (np.abs(out[identity].numpy() - g["TCO_in"][identity]) <= tol[identity]).all()
 
 
 def test_pose_update_semantics():

@@ -1,4 +1,6 @@
 """Mesh loading, units, the official point sampling and its multi-object padding rule."""
+import json
+
 import numpy as np
 import pytest
 import trimesh
@@ -6,16 +8,28 @@ import trimesh
 from megapose_core.meshes import MeshDatabase, find_mesh_files, load_mesh
 
 
+def _half_last_digit(value: float) -> float:
+    """Half a unit of the last decimal a JSON number was written with (its rounding)."""
+    text = repr(float(value))
+    decimals = len(text.split(".")[1]) if "." in text and "e" not in text else 0
+    return 0.5 * 10.0 ** -decimals
+
+
 def test_lmo_mesh_units_and_points(golden, lmo_dir):
     g = golden("crops")
-    mesh = load_mesh(lmo_dir / "models/obj_000005.ply", units="mm")
+    obj_id = int(g["rgb_obj_id"])
+    path = lmo_dir / "models" / f"obj_{obj_id:06d}.ply"
+    mesh = load_mesh(path, units="mm")
     assert len(mesh.vertices) == int(g["rgb_n_mesh_vertices"])
     assert mesh.vertex_colors is not None and mesh.vertex_colors.shape == (len(mesh.vertices), 4)
-    # BOP models_info: diameter 201.404 mm, size_x 100.792 mm.
-    assert mesh.diameter == pytest.approx(0.201404, abs=2e-4)
-    assert mesh.extents[0] == pytest.approx(0.100792, abs=1e-5)
-    in_metres = load_mesh(lmo_dir / "models/obj_000005.ply", units="m")
-    assert np.allclose(in_metres.vertices * 0.001, mesh.vertices)
+    # BOP models_info (mm, rounded when written): the diameter (largest vertex distance) and the x size.
+    # Bound: that rounding + the float32 vertices' own rounding at their magnitude (PLY stores float32).
+    info = json.loads((lmo_dir / "models" / "models_info.json").read_text())[str(obj_id)]
+    vertex_rounding = float(np.finfo(np.float32).eps) * np.abs(mesh.vertices).max() * 1000   # 2 × half an ulp
+    for ours, key in ((mesh.diameter, "diameter"), (mesh.extents[0], "size_x")):
+        assert abs(ours * 1000 - info[key]) <= _half_last_digit(info[key]) + vertex_rounding, key
+    in_metres = load_mesh(path, units="m")
+    assert np.allclose(in_metres.vertices * 0.001, mesh.vertices, rtol=1e-15, atol=0)
     db = MeshDatabase([mesh])
     idx = g["rgb_points_2000_idx"]
     assert np.array_equal(db.sample_points([mesh.label], 2000)[0].numpy(), (mesh.vertices[idx]).astype(np.float32))
@@ -34,11 +48,14 @@ def test_multi_object_padding_depends_on_database_order(golden, lmo_dir):
     assert db.labels == labels_db
     pts = db.sample_points([f"obj_{i:06d}" for i in g["mo_obj_ids"]], 2000).numpy()
     assert np.array_equal(pts, g["mo_points_2000"])
-    # An object's points change with the object set, except for the largest mesh.
-    single = MeshDatabase.from_folder(lmo_dir / "models", labels=["obj_000005"]).sample_points(["obj_000005"])[0]
-    i5 = list(g["mo_obj_ids"]).index(5)
+    # An object's points change with the object set, except for the largest mesh (nothing to pad): the
+    # single-object sample of the rgb block's object equals its multi-object sample only if it is the largest.
+    label = f"obj_{int(g['rgb_obj_id']):06d}"
+    assert np.array_equal(g["rgb_points_2000"], MeshDatabase.from_folder(lmo_dir / "models", labels=[label])
+                          .sample_points([label])[0].numpy())
+    i = list(g["mo_obj_ids"]).index(int(g["rgb_obj_id"]))
     largest = max(labels_db, key=lambda l: len(db[l].vertices))
-    assert (largest == "obj_000005") == np.array_equal(pts[i5], single.numpy())
+    assert (largest == label) == np.array_equal(pts[i], g["rgb_points_2000"])
 
 
 def test_folder_layouts(tmp_path, lmo_dir):

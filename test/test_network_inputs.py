@@ -1,18 +1,26 @@
 """One full official refiner iteration (RGB-D refiner layout) up to the network input and the pose update.
 
-Crops, poses and intrinsics are compared with the golden arrays numerically; the renders (GL-driver
-dependent) by convention and statistics: silhouettes, colours, normals encoding and normalised depth.
+Crops, poses and intrinsics are compared with the golden arrays numerically, within float32 bounds
+computed from the golden inputs (``float32_bounds``); the renders (GL-driver dependent) by convention and
+statistics: silhouettes, colours, normals encoding and normalised depth. Every input (image, object,
+poses) comes from the golden file.
 """
+import json
+
 import cv2
 import numpy as np
 import pytest
 import torch
 
+from float32_bounds import (K_crop_tol, crop_box_tol, gamma, multiview_poses_tol, pose_update_tol, projection_tol,
+                            roi_align_tol, rotation_tol)
+from megapose_core.geometry.crops import DEPTH_VALID_MIN, crop_geometry, roi_align
 from megapose_core.geometry.transforms import apply_refiner_output
 from megapose_core.inference.network_inputs import (COARSE_LAYOUT, REFINER_RGB_LAYOUT, REFINER_RGBD_LAYOUT,
                                                     build_network_inputs, normalize_depth)
 from megapose_core.meshes import MeshDatabase
 from megapose_core.rendering import Renderer
+from megapose_core.views import front_3views_camera_poses
 
 
 @pytest.fixture(scope="module")
@@ -20,8 +28,12 @@ def setup(golden, lmo_dir):
     g = golden("refiner_iteration")
     label = f"obj_{int(g['obj_id']):06d}"
     db = MeshDatabase.from_folder(lmo_dir / "models", labels=[label])
-    rgb = cv2.imread(str(lmo_dir / "test/000002/rgb/000003.png"))[:, :, ::-1].copy()
-    depth = cv2.imread(str(lmo_dir / "test/000002/depth/000003.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
+    scene = lmo_dir / "test" / "000002"   # the golden README: LM-O scene 000002
+    image_id = int(g["image_id"])
+    rgb = cv2.imread(str(scene / "rgb" / f"{image_id:06d}.png"))[:, :, ::-1].copy()
+    depth_scale = json.loads((scene / "scene_camera.json").read_text())[str(image_id)].get("depth_scale", 1.0)
+    depth = (cv2.imread(str(scene / "depth" / f"{image_id:06d}.png"), cv2.IMREAD_UNCHANGED).astype(np.float32)
+             * depth_scale / 1000)
     image = torch.cat((torch.from_numpy(rgb).permute(2, 0, 1).float() / 255, torch.from_numpy(depth)[None]))[None]
     renderer = Renderer(db)
     K = torch.from_numpy(g["K"])[None].repeat(2, 1, 1)
@@ -30,27 +42,57 @@ def setup(golden, lmo_dir):
     return g, db, renderer, image, K, label, inputs
 
 
-def rel_err(a, b, floor=1e-3):
-    return float(np.max(np.abs(np.asarray(a) - b) / (np.abs(b) + floor)))
+def iteration_tolerances(g, db, label):
+    """Float32 bounds of the iteration's geometry, from the golden inputs (``float32_bounds``)."""
+    B = len(g["TCO_input"])
+    p2000 = db.sample_points([label] * B, 2000).numpy()
+    p200 = db.sample_points([label] * B, 200).numpy()
+    uv = projection_tol(p2000, g["TCO_input"], g["K"])
+    box = crop_box_tol(uv, g["boxes_crop"].astype(np.float64))
+    k0 = K_crop_tol(g["K"], g["boxes_crop"].astype(np.float64), box)
+    TC0_CV = front_3views_camera_poses(torch.from_numpy(g["tCR"])).numpy()
+    views_tol = multiview_poses_tol(TC0_CV, g["TCO_input"])
+    V = views_tol.shape[1]
+    flat = torch.from_numpy(g["TCV_O_input"]).reshape(B * V, 4, 4)
+    K = torch.from_numpy(g["K"])[None].repeat(B * V, 1, 1)
+    views = crop_geometry(K, flat, torch.from_numpy(p200).repeat_interleave(V, 0), (480, 640), tCR=flat[:, :3, 3])
+    uv_v = projection_tol(np.repeat(p200, V, 0), flat.numpy(), g["K"], pose_tol=views_tol.reshape(B * V, 4, 4))
+    box_v = crop_box_tol(uv_v, views.boxes_crop.double().numpy())
+    kv = K_crop_tol(g["K"], views.boxes_crop.double().numpy(), box_v).reshape(B, V, 3, 3)
+    kv[:, 0] = k0
+    return {"uv": uv, "box": box, "K_crop": k0, "TCV_O": views_tol, "KV_crop": kv}
 
 
 def test_geometry_of_the_iteration(setup):
-    g, *_, inputs = setup
-    assert np.abs(inputs.TCO.numpy() - g["TCO_input"]).max() < 1e-6
-    assert np.abs(inputs.tCR.numpy() - g["tCR"]).max() < 1e-6
-    assert np.abs(inputs.TCV_O.numpy() - g["TCV_O_input"]).max() < 1e-5
-    assert rel_err(inputs.K_crop.numpy(), g["K_crop"]) < 1e-5
-    assert rel_err(inputs.KV_crop.numpy(), g["KV_crop"]) < 1e-5
-    assert rel_err(inputs.boxes_rend.numpy(), g["boxes_rend"]) < 1e-5
-    assert rel_err(inputs.boxes_crop.numpy(), g["boxes_crop"]) < 1e-5
+    g, db, _, _, _, label, inputs = setup
+    tol = iteration_tolerances(g, db, label)
+    assert np.abs(inputs.TCO.numpy() - g["TCO_input"]).max() <= rotation_tol()
+    assert np.array_equal(inputs.tCR.numpy(), g["tCR"])               # the anchor is the pose's translation
+    assert (np.abs(inputs.TCV_O.numpy() - g["TCV_O_input"]) <= tol["TCV_O"]).all()
+    assert (np.abs(inputs.K_crop.numpy() - g["K_crop"]) <= tol["K_crop"]).all()
+    assert (np.abs(inputs.KV_crop.numpy() - g["KV_crop"]) <= tol["KV_crop"]).all()
+    assert (np.abs(inputs.boxes_rend.numpy() - g["boxes_rend"]) <= tol["uv"][:, None]).all()
+    assert (np.abs(inputs.boxes_crop.numpy() - g["boxes_crop"]) <= tol["box"][:, None]).all()
 
 
 def test_observation_crop_with_normalised_depth(setup):
-    g, *_, inputs = setup
-    assert inputs.images_crop.shape == (2, 4, 240, 320)
-    assert np.abs(inputs.images_crop.numpy() - g["images_crop"]).max() < 1e-4
+    g, db, _, image, _, label, inputs = setup
+    tol = iteration_tolerances(g, db, label)
+    assert inputs.images_crop.shape == g["images_crop"].shape
+    rgb, depth = image[0, :3].numpy(), image[0, 3].numpy()
+    ours, ref = inputs.images_crop.numpy(), g["images_crop"]
+    assert np.abs(ours[:, :3] - ref[:, :3]).max() <= roi_align_tol(rgb, g["boxes_crop"], tol["box"])
+    # Depth, normalised as clamp(d / tCR_z, 0, 2) − 1: compared where both codes take the same side of the
+    # validity threshold (a pixel whose interpolated validity lies within the bound of it may fall either way).
+    boxes = torch.from_numpy(g["boxes_crop"])
+    valid = roi_align(torch.from_numpy((depth > 0).astype(np.float32))[None, None], boxes)[:, 0].numpy()
+    decided = np.abs(valid - DEPTH_VALID_MIN) > roi_align_tol((depth > 0).astype(np.float32), g["boxes_crop"],
+                                                               tol["box"])
+    depth_tol = roi_align_tol(depth, g["boxes_crop"], tol["box"]) / g["tCR"][:, 2] + gamma(2) * 2
+    diff = np.abs(ours[:, 3] - ref[:, 3])
+    assert (diff[decided] <= np.broadcast_to(depth_tol[:, None, None], diff.shape)[decided]).all()
     # Missing depth maps to -1 with tCR_scale_clamp_center.
-    assert (inputs.images_crop[:, 3][g["images_crop"][:, 3] == -1] == -1).all()
+    assert (ours[:, 3][(ref[:, 3] == -1) & decided] == -1).all()
 
 
 def test_renders_by_convention_and_statistics(setup):
@@ -74,12 +116,21 @@ def test_renders_by_convention_and_statistics(setup):
 
 
 def test_network_input_layout_and_pose_update(setup):
-    g, *_, inputs = setup
+    g, db, _, _, _, label, inputs = setup
     assert inputs.x.shape == (2, 32, 240, 320)
     assert torch.equal(inputs.x[:, :4], inputs.images_crop) and torch.equal(inputs.x[:, 4:], inputs.renders)
-    net_out = torch.from_numpy(g["net_out"]).repeat(2, 1)
+    B = len(g["TCO_input"])
+    net_out = torch.from_numpy(g["net_out"]).repeat(B, 1)
     TCO_out = apply_refiner_output(inputs.TCO, inputs.K_crop, net_out, inputs.tCR)
-    assert rel_err(TCO_out.numpy(), g["TCO_output"], floor=1e-6) < 1e-5
+    tol = pose_update_tol(g["TCO_input"], g["K_crop"], net_out.numpy(), g["tCR"])
+    # Our K_crop differs from the official one within its bound: x' = (vx / fx + x / z)·z' moves by
+    # |vx|·Δfx / fx²·|z'|.
+    k_tol = iteration_tolerances(g, db, label)["K_crop"]
+    z_new = np.abs(net_out[:, 8].numpy() * g["tCR"][:, 2])
+    for axis in (0, 1):
+        tol[:, axis, 3] += (np.abs(net_out[:, 6 + axis].numpy()) * k_tol[:, axis, axis]
+                            / g["K_crop"][:, axis, axis] ** 2 * z_new)
+    assert (np.abs(TCO_out.numpy() - g["TCO_output"]) <= tol).all()
 
 
 def assert_same_render(a, b):

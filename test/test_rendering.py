@@ -117,7 +117,8 @@ def test_sphere_matches_official_conventions(renderer, renders):
 
 
 def test_object_matches_official_render(renderer, renders):
-    out = renderer.render(["obj_000005"], torch.from_numpy(renders["obj_TCO"][None]),
+    label = f"obj_{int(renders['obj_id']):06d}"
+    out = renderer.render([label], torch.from_numpy(renders["obj_TCO"][None]),
                           torch.from_numpy(renders["obj_K_crop"][None]), resolution=(H, W))
     mask = out.depth[0, 0].numpy() > 0
     assert _iou(mask, renders["obj_mask"]) >= 0.95           # observed 0.992
