@@ -9,7 +9,8 @@ import pytest
 
 from megapose_core.examples import bundled_example
 from megapose_core.models.embedded import embedded_model_installed
-from megapose_ros.client import PoseNodeClient, PoseNodeProcess, ros_process_env
+from megapose_ros.client import PoseNodeClient, PoseNodeProcess, frame_messages, ros_process_env
+from msg_adapters.image import numpy_to_image
 from ros_helpers import REPO
 
 NODE_EXE = REPO / "install" / "megapose_ros" / "lib" / "megapose_ros" / "pose_node"
@@ -48,13 +49,16 @@ def test_node_geometric_estimates_tracks_and_recovers_after_reset(tmp_path):
                 assert "runs the training-free RGB-D model 'geometric'" in node.log_text()
             stamp = 1_700_000_000 * 1_000_000_000
 
-            def send(i, with_boxes=True):
+            def send(i, with_boxes=True, depth_mm=False):
                 nonlocal stamp
                 stamp += 100_000_000
                 boxes = [(o["label"], tuple(float(v) for v in o["bbox_obj"]), 1.0)
                          for o in ex.frames[i]["objects"]] if with_boxes else None
-                client.publish_frame(stamp, ex.frame_rgb(i), ex.K, boxes, depth=ex.frame_depth(i),
-                                     frame_id="camera_optical")
+                msgs = frame_messages(stamp, ex.frame_rgb(i), ex.K, boxes, ex.frame_depth(i), "camera_optical")
+                if depth_mm:   # a 16UC1 camera (millimetres) instead of 32FC1 metres
+                    mm = np.round(ex.frame_depth(i) * 1000).astype(np.uint16)
+                    msgs["depth"] = numpy_to_image(mm, "16UC1", msgs["image"].header)
+                client.publish(msgs)
                 result = client.wait_frame(stamp, WAIT_S)
                 assert result is not None, (i, client.diagnostics, node.log_text()[-2000:])
                 assert sorted(o["label"] for o in result.objects) == sorted(labels)
@@ -76,7 +80,7 @@ def test_node_geometric_estimates_tracks_and_recovers_after_reset(tmp_path):
             assert client.reset()
             new_ids = send(3)                                              # estimated again from the boxes
             assert steps() == (2, 2) and set(new_ids.values()).isdisjoint(ids.values())
-            assert send(4) == new_ids and steps() == (2, 3)
+            assert send(4, depth_mm=True) == new_ids and steps() == (2, 3)
     finally:
         code, _ = node.stop()
     assert code == 0, node.log_text()[-3000:]
