@@ -8,6 +8,7 @@ and counted) and publishes, each with the header of the input image:
   /megapose/detections  vision_msgs/Detection3DArray
   /megapose/markers     visualization_msgs/MarkerArray
   /megapose/overlay     sensor_msgs/Image (with publish_overlay)
+  /tf                   tf2_msgs/TFMessage, a frame per object (with publish_tf; see frame_names)
 and /diagnostics (diagnostic_msgs/DiagnosticArray) every second. Service ~/reset (std_srvs/Trigger)
 forgets the tracks. Bad input never stops the node: the frame is skipped, a throttled warning names the
 problem and the diagnostics count it.
@@ -43,11 +44,13 @@ from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image
 from std_srvs.srv import Trigger
+from tf2_msgs.msg import TFMessage
 from vision_msgs.msg import Detection2DArray, Detection3DArray
 from visualization_msgs.msg import MarkerArray
 
 from megapose_core.openmp_env import prefer_short_openmp_spin
 from megapose_ros.flow import HeapTrimmer, KeyedThrottle, LatestSlot, RateMeter, StaleFrameGate
+from megapose_ros.frame_names import InstanceFrameNames
 from megapose_ros.overlay import draw_overlay
 from megapose_ros.time_sync import ApproximateTimeSync, stamp_ns
 from megapose_ros.tracking import PoseTracker
@@ -57,6 +60,7 @@ from msg_adapters.diagnostics import make_diagnostic_array
 from msg_adapters.image import depth_to_numpy, image_to_numpy, numpy_to_image
 from msg_adapters.markers import MeshResource, poses_to_marker_array
 from msg_adapters.poses import ObjectPose, pose_to_msg, poses_to_detection3d_array
+from msg_adapters.tf import poses_to_tf_message
 
 NODE_NAME = "megapose"
 SO3_GRID_SIZES = (72, 512, 576, 4608)  # megapose_core.hypotheses.SO3_GRID_SIZES (+ 512, an alias of 576)
@@ -119,6 +123,10 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "sync_queue_size": (10, "Messages kept per stream while waiting for a complete set."),
     "reliable_qos": (False, "Subscribe with reliable QoS instead of the sensor-data (best effort) profile."),
     "publish_overlay": (False, "Publish /megapose/overlay, the input image with the estimated objects drawn."),
+    "publish_tf": (True, "Publish each object as a TF frame on /tf: parent = the image's frame_id, stamp = the image "
+                   "stamp, child = <tf_prefix><label> (further instances of a label: <tf_prefix><label>_2, _3, "
+                   "... stable while tracked)."),
+    "tf_prefix": ("megapose/", "Prefix of the objects' TF child frames."),
     "num_threads": (0, "Torch CPU threads (0 = torch default)."),
     "diagnostics_period_s": (1.0, "Period of the /diagnostics message (s)."),
     "warn_throttle_s": (5.0, "At most one warning per problem kind per this many seconds."),
@@ -185,6 +193,9 @@ class PoseNode(Node):
         self._pub_overlay = (self.create_publisher(Image, "/megapose/overlay", qos_profile_sensor_data)
                              if self.cfg["publish_overlay"] else None)
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        # /tf as tf2_ros' TransformBroadcaster publishes it (reliable, depth 100).
+        self._pub_tf = self.create_publisher(TFMessage, "/tf", QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+        self._frame_names = InstanceFrameNames(self.cfg["tf_prefix"])
         self._marker_ids: set[int] = set()
         self._distortion_warned = False
         self._mesh_resources: dict = {}
@@ -357,6 +368,7 @@ class PoseNode(Node):
             if self._reset_requested.is_set():
                 self._reset_requested.clear()
                 self._tracker.reset()
+                self._frame_names.reset()
                 self.get_logger().info("tracks reset")
             elif self._skip_stale(frame):
                 continue
@@ -464,6 +476,10 @@ class PoseNode(Node):
             self._pub_det.publish(poses_to_detection3d_array(objects, header))
             markers, self._marker_ids = poses_to_marker_array(objects, header, self._marker_ids, self._mesh_resources)
             self._pub_markers.publish(markers)
+            if self.cfg["publish_tf"]:
+                names = self._frame_names.names([(o.object_id, o.label) for o in objects])
+                if objects:
+                    self._pub_tf.publish(poses_to_tf_message(objects, header, names))
             if self._pub_overlay is not None:
                 image = draw_overlay(rgb, K, [(o.label, o.TCO, o.extents, o.score) for o in objects])
                 self._pub_overlay.publish(numpy_to_image(image, "rgb8", header))

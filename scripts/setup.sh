@@ -49,24 +49,27 @@ if ! ldconfig -p | grep -q 'libEGL_mesa\|libOSMesa'; then
 fi
 
 # 4. ROS workspace: colcon builds the package (ament_python) and any interface packages under ros_interfaces/.
-# A real vision_msgs (e.g. a ROS install on this machine) wins over the copy carried in ros_interfaces/.
+# A real interface package (e.g. vision_msgs or tf2_msgs of a ROS install on this machine) wins over the
+# copy carried in ros_interfaces/.
 ws_stripped() { printf '%s' "${1:-}" | tr ':' '\n' | grep -v "^$ROOT/install/" | paste -sd: -; }
-real_vision_msgs=0
-if PYTHONPATH="$(ws_stripped "${PYTHONPATH:-}")" LD_LIBRARY_PATH="$(ws_stripped "${LD_LIBRARY_PATH:-}")" "$PY" -c \
-    'from vision_msgs.msg import Detection2DArray as M; M.__class__.__import_type_support__()' >/dev/null 2>&1; then
-  real_vision_msgs=1
-fi
+has_real() {  # $1 = package, $2 = one of its messages
+  PYTHONPATH="$(ws_stripped "${PYTHONPATH:-}")" LD_LIBRARY_PATH="$(ws_stripped "${LD_LIBRARY_PATH:-}")" "$PY" -c \
+    "from $1.msg import $2 as M; M.__class__.__import_type_support__()" >/dev/null 2>&1
+}
+declare -A probe_msg=([vision_msgs]=Detection2DArray [tf2_msgs]=TFMessage)
+real_interfaces=""
 colcon_paths=(.)
 for d in ros_interfaces/*/; do
   if [ ! -f "$d/package.xml" ]; then continue; fi
-  if [ "$real_vision_msgs" = 1 ] && [ "$(basename "$d")" = vision_msgs ]; then
-    say "vision_msgs is already available outside this workspace: not building ros_interfaces/vision_msgs"
-    rm -rf "$ROOT/install/vision_msgs" "$ROOT/build/vision_msgs"; continue
+  name="$(basename "$d")"
+  if [ -n "${probe_msg[$name]:-}" ] && has_real "$name" "${probe_msg[$name]}"; then
+    say "$name is already available outside this workspace: not building ros_interfaces/$name"
+    rm -rf "$ROOT/install/$name" "$ROOT/build/$name"; real_interfaces+=" $name"; continue
   fi
   colcon_paths+=("${d%/}")
 done
 bstamp="$ROOT/install/.megapose_build.sha256"
-bwant="$( (echo "$want" "real_vision_msgs=$real_vision_msgs"; cat package.xml setup.py setup.cfg
+bwant="$( (echo "$want" "real_interfaces=$real_interfaces"; cat package.xml setup.py setup.cfg
            if [ -d ros_interfaces ]; then find ros_interfaces -type f | sort | xargs -r cat; fi
            # install/ holds a copy of the Python packages: rebuild it when their sources change.
            find megapose_core megapose_ros msg_adapters -type f \( -name '*.py' -o -name '*.npz' -o -name '*.frag' \
