@@ -18,6 +18,8 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", ["config/pose_node.yaml"]),
+        (f"share/{PACKAGE}/launch", ["launch/pose_node.launch.py"]),
     ],
     install_requires=["setuptools"],
     zip_safe=False,

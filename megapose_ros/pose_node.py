@@ -36,7 +36,7 @@ from typing import Any
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -73,7 +73,8 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "meshes_dir": ("", "Folder of object meshes: <label>.ply|obj|... or <label>/<one mesh file> (required)."),
     "mesh_units": ("mm", "Units of the mesh files: mm | m."),
     "mode": ("estimate", "estimate: full estimate on every frame; track: refine each object from its previous "
-             "pose, full estimate only for new or lost objects."),
+             "pose, full estimate only for new or lost objects. Live; whether frames may go without detections "
+             "(track_without_detections) is decided by the mode at start."),
     "device": ("cpu", "Torch device: cpu | cuda | cuda:N."),
     "model": ("default", "Model: 'default' (the bundled one; with use_depth and no trained default installed, "
               "'geometric'), 'geometric' (training-free RGB-D: depth scoring + ICP, needs use_depth), 'random' "
@@ -133,6 +134,12 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
 }
 
 
+# Parameters that `ros2 param set` may change while the node runs (validated by _on_set_parameters); the
+# others are read once at start and refused at run time.
+LIVE_PARAMETERS = ("score_threshold", "n_refiner_iterations", "track_refiner_iterations", "mode", "publish_overlay",
+                   "publish_tf", "lost_after_frames")
+
+
 class ConfigError(ValueError):
     """A parameter value the node cannot run with."""
 
@@ -143,7 +150,9 @@ class PoseNode(Node):
     def __init__(self, **node_kwargs):
         super().__init__(NODE_NAME, **node_kwargs)
         for name, (default, description) in PARAMETERS.items():
-            self.declare_parameter(name, default, ParameterDescriptor(description=description, read_only=True))
+            live = name in LIVE_PARAMETERS
+            self.declare_parameter(name, default, ParameterDescriptor(
+                description=description + ("" if live else " (read at start: changing it needs a restart)")))
         self.cfg = self._read_config()
 
         # Statistics, shared between the callbacks, the worker and the diagnostics timer.
@@ -190,8 +199,7 @@ class PoseNode(Node):
         self._pub_pose = self.create_publisher(PoseStamped, "/megapose/poses", 10)
         self._pub_det = self.create_publisher(Detection3DArray, "/megapose/detections", 10)
         self._pub_markers = self.create_publisher(MarkerArray, "/megapose/markers", 10)
-        self._pub_overlay = (self.create_publisher(Image, "/megapose/overlay", qos_profile_sensor_data)
-                             if self.cfg["publish_overlay"] else None)
+        self._pub_overlay = None   # created when publish_overlay is (or becomes) true
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         # /tf as tf2_ros' TransformBroadcaster publishes it (reliable, depth 100).
         self._pub_tf = self.create_publisher(TFMessage, "/tf", QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
@@ -200,6 +208,7 @@ class PoseNode(Node):
         self._distortion_warned = False
         self._mesh_resources: dict = {}
 
+        self.add_on_set_parameters_callback(self._on_set_parameters)
         self._reset_requested = threading.Event()
         self._srv_reset = self.create_service(Trigger, "~/reset", self._on_reset)
         self._diag_timer = self.create_timer(self.cfg["diagnostics_period_s"], self._publish_diagnostics)
@@ -264,6 +273,32 @@ class PoseNode(Node):
         if warn and self._throttle.allow(kind):
             n = self._throttle.take_suppressed(kind)
             self.get_logger().warning(f"{kind}: {text}" + (f" ({n} similar since the last warning)" if n else ""))
+
+    # ----------------------------------------------------------------- live parameters
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        """Accept changes of LIVE_PARAMETERS with valid values (applied at the next frame); refuse the rest."""
+        checks = {
+            "score_threshold": (lambda v: 0.0 <= v <= 1.0, "must be in [0, 1]"),
+            "n_refiner_iterations": (lambda v: v >= 0, "must be >= 0"),
+            "track_refiner_iterations": (lambda v: v >= 0, "must be >= 0"),
+            "mode": (lambda v: v in ("estimate", "track"), "must be estimate or track"),
+            "lost_after_frames": (lambda v: v >= 1, "must be >= 1"),
+        }
+        for p in params:
+            if p.name not in LIVE_PARAMETERS:
+                return SetParametersResult(successful=False, reason=(
+                    f"{p.name} is read at start (meshes, model, device, inputs...): restart the node to change it; "
+                    f"live parameters: {', '.join(LIVE_PARAMETERS)}"))
+            check = checks.get(p.name)
+            if check is not None and not check[0](p.value):
+                return SetParametersResult(successful=False, reason=f"{p.name} {check[1]}, got {p.value!r}")
+        for p in params:
+            self.cfg[p.name] = p.value
+            tracker = self._tracker
+            if tracker is not None and hasattr(tracker, p.name):
+                setattr(tracker, p.name, type(getattr(tracker, p.name))(p.value))
+            self.get_logger().info(f"parameter {p.name} = {p.value!r}")
+        return SetParametersResult(successful=True)
 
     # ----------------------------------------------------------------- callbacks
     def _on_message(self, stream: str, msg: Any) -> None:
@@ -480,7 +515,9 @@ class PoseNode(Node):
                 names = self._frame_names.names([(o.object_id, o.label) for o in objects])
                 if objects:
                     self._pub_tf.publish(poses_to_tf_message(objects, header, names))
-            if self._pub_overlay is not None:
+            if self.cfg["publish_overlay"]:
+                if self._pub_overlay is None:
+                    self._pub_overlay = self.create_publisher(Image, "/megapose/overlay", qos_profile_sensor_data)
                 image = draw_overlay(rgb, K, [(o.label, o.TCO, o.extents, o.score) for o in objects])
                 self._pub_overlay.publish(numpy_to_image(image, "rgb8", header))
         except Exception as e:  # e.g. a non-rigid pose, or publishing during shutdown

@@ -72,8 +72,8 @@ bstamp="$ROOT/install/.megapose_build.sha256"
 bwant="$( (echo "$want" "real_interfaces=$real_interfaces"; cat package.xml setup.py setup.cfg
            if [ -d ros_interfaces ]; then find ros_interfaces -type f | sort | xargs -r cat; fi
            # install/ holds a copy of the Python packages: rebuild it when their sources change.
-           find megapose_core megapose_ros msg_adapters -type f \( -name '*.py' -o -name '*.npz' -o -name '*.frag' \
-             -o -name '*.vert' -o -name '*.json' \) | sort | xargs -r sha256sum) | sha256sum | cut -d' ' -f1)"
+           find megapose_core megapose_ros msg_adapters config launch -type f \( -name '*.py' -o -name '*.npz' -o -name '*.frag' \
+             -o -name '*.vert' -o -name '*.json' -o -name '*.yaml' \) | sort | xargs -r sha256sum) | sha256sum | cut -d' ' -f1)"
 if [ "$(cat "$bstamp" 2>/dev/null || true)" != "$bwant" ] || [ ! -d install ]; then
   say "colcon build (${colcon_paths[*]})"
   ( export AMENT_PREFIX_PATH="$VENV"; source "$VENV/bin/activate";

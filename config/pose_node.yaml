@@ -1,0 +1,89 @@
+# Parameters of the megapose pose node (pose_node), every one with its default.
+# Use: pose_node --ros-args --params-file <this file>   (or the launch file's params_file argument).
+# Installed to share/megapose_ros/config/. '/**' applies to the node whatever its name or namespace.
+/**:
+  ros__parameters:
+    # Folder of object meshes: <label>.ply|obj|... or <label>/<one mesh file> (required).
+    meshes_dir: ""
+    # Units of the mesh files: mm | m.
+    mesh_units: "mm"
+    # estimate: full estimate on every frame; track: refine each object from its previous pose, full
+    # estimate only for new or lost objects.
+    mode: "estimate"
+    # Torch device: cpu | cuda | cuda:N.
+    device: "cpu"
+    # Model: 'default' (the bundled one; with use_depth and no trained default installed, 'geometric'),
+    # 'geometric' (training-free RGB-D: depth scoring + ICP, needs use_depth), 'random' (smoke test:
+    # random ResNet-34 weights), 'random:<backbone_str>' (random weights of a smaller backbone, e.g.
+    # random:resnet18_width=0.25) or an official name such as megapose-1.0-RGB (then its checkpoints are
+    # read from models_dir).
+    model: "default"
+    # Training run folder of the coarse network (official layout: config.yaml + checkpoint.pth.tar, e.g.
+    # written by megapose-train). Give both run folders or neither; together they replace `model`.
+    coarse_run_dir: ""
+    # Training run folder of the refiner network (see coarse_run_dir).
+    refiner_run_dir: ""
+    # Folder holding the official checkpoints (megapose-models/<run_id>/); empty = the estimator's
+    # default.
+    models_dir: ""
+    # Coarse rotation hypotheses per detection: 72, 576 or 4608 (fewer is faster).
+    so3_grid_size: 576
+    # Best coarse hypotheses refined per detection; 0 = the model's default (1, or 5 for the multi-
+    # hypothesis models).
+    n_pose_hypotheses: 0
+    # Network precision: auto (bf16 on CUDA and on CPUs with native bf16, else fp32) | fp32 | bf16.
+    dtype: "auto"
+    # Refiner iterations of a full estimate.
+    n_refiner_iterations: 5
+    # Refiner iterations per frame for a tracked object (mode track).
+    track_refiner_iterations: 1
+    # Mode track: an object whose pose score falls below this is re-initialised from its detection (or
+    # dropped when it has none).
+    score_threshold: 0.3
+    # Mode track: a tracked object is dropped after this many frames in a row whose detections have none
+    # of its label (frames without any detections message do not count).
+    lost_after_frames: 10
+    # Mode track: re-initialise an object when the IoU between its detection box and the box of its
+    # projected pose is below this.
+    reinit_iou_threshold: 0.3
+    # Mode track: a frame (image + camera_info) whose detections do not arrive in time is still processed
+    # for the objects already tracked (refiner only). False: every frame needs its detections.
+    track_without_detections: true
+    # Mode track with track_without_detections: a frame is processed without detections once a message of
+    # any input stream stamped more than this (and more than sync_tolerance_s) after it has arrived. Keep
+    # it above the detector's latency: detections arriving later than that are dropped as late.
+    detections_timeout_s: 0.1
+    # Mode track with track_without_detections, while objects are tracked: also process a frame without
+    # detections once its image has waited this long (wall clock) for them, instead of until the next
+    # frame arrives (lower latency with a live camera; detections arriving later are dropped as late).
+    # Negative: off (stamp time only, as for a replayed bag).
+    detections_wall_timeout_s: -1.0
+    # Mode track, frames without detections: skip a frame that has waited more than half an input period
+    # for the worker and serve the next one fresh (lower latency when processing takes about a frame
+    # period). Only while processing takes under 1.2 input periods and never twice in a row, so at least 2
+    # of 3 frames are still processed. False: always process the newest frame.
+    skip_stale_frames: true
+    # Also subscribe to depth (16UC1 mm or 32FC1 m) and give it to the estimator.
+    use_depth: false
+    # Only these labels are estimated (empty or unset = all).
+    # labels: ["obj_000005", "obj_000008"]   (unset = every mesh of meshes_dir)
+    # Largest stamp difference (s) between the image and the other streams of a set.
+    sync_tolerance_s: 0.01
+    # Messages kept per stream while waiting for a complete set.
+    sync_queue_size: 10
+    # Subscribe with reliable QoS instead of the sensor-data (best effort) profile.
+    reliable_qos: false
+    # Publish /megapose/overlay, the input image with the estimated objects drawn.
+    publish_overlay: false
+    # Publish each object as a TF frame on /tf: parent = the image's frame_id, stamp = the image stamp,
+    # child = <tf_prefix><label> (further instances of a label: <tf_prefix><label>_2, _3, ... stable while
+    # tracked).
+    publish_tf: true
+    # Prefix of the objects' TF child frames.
+    tf_prefix: "megapose/"
+    # Torch CPU threads (0 = torch default).
+    num_threads: 0
+    # Period of the /diagnostics message (s).
+    diagnostics_period_s: 1.0
+    # At most one warning per problem kind per this many seconds.
+    warn_throttle_s: 5.0

@@ -1,0 +1,57 @@
+"""Launch the megapose pose node with a YAML of parameters and the camera / detector topics remapped.
+
+    ros2 launch megapose_ros pose_node.launch.py meshes_dir:=/path/to/meshes \
+        image:=/camera/camera/color/image_raw camera_info:=/camera/camera/color/camera_info \
+        depth:=/camera/camera/aligned_depth_to_color/image_raw detections:=/detector/detections \
+        model:=geometric use_depth:=true
+
+(the topics above are a RealSense's with depth aligned to colour). Arguments left empty keep the value of
+the params file (default: the installed config/pose_node.yaml, every parameter with its default).
+Written to the ROS 2 Jazzy launch / launch_ros API.
+"""
+from launch import LaunchDescription
+from launch.actions import DeclareLaunchArgument, OpaqueFunction
+from launch.substitutions import LaunchConfiguration, PathJoinSubstitution
+from launch_ros.actions import Node
+from launch_ros.substitutions import FindPackageShare
+
+# Input topics of the node (relative names it subscribes to) -> what they are remapped to by default.
+TOPICS = {
+    "image": "image",
+    "camera_info": "camera_info",
+    "depth": "depth",
+    "detections": "detections",
+}
+# Node parameters settable from the command line; empty = keep the params file's value.
+PARAMETER_ARGUMENTS = {
+    "model": "Model: default | geometric | random | an official megapose-1.0-* name.",
+    "models_dir": "Folder of the official megapose-models run folders.",
+    "meshes_dir": "Folder of object meshes (<label>.ply or <label>/<mesh>).",
+    "device": "Torch device: cpu | cuda | cuda:N.",
+    "use_depth": "true: also subscribe to depth (needed by model geometric).",
+}
+BOOLEAN_PARAMETERS = ("use_depth",)
+
+
+def _node(context):
+    overrides = {}
+    for name in PARAMETER_ARGUMENTS:
+        value = LaunchConfiguration(name).perform(context)
+        if value != "":
+            overrides[name] = value.lower() == "true" if name in BOOLEAN_PARAMETERS else value
+    remappings = [(topic, LaunchConfiguration(topic).perform(context)) for topic in TOPICS]
+    return [Node(package="megapose_ros", executable="pose_node", name="megapose", output="screen",
+                 parameters=[LaunchConfiguration("params_file").perform(context), overrides],
+                 remappings=remappings)]
+
+
+def generate_launch_description() -> LaunchDescription:
+    arguments = [DeclareLaunchArgument(
+        "params_file",
+        default_value=PathJoinSubstitution([FindPackageShare("megapose_ros"), "config", "pose_node.yaml"]),
+        description="YAML file of node parameters.")]
+    arguments += [DeclareLaunchArgument(topic, default_value=default, description=f"Topic remapped to the node's '{topic}' input.")
+                  for topic, default in TOPICS.items()]
+    arguments += [DeclareLaunchArgument(name, default_value="", description=description)
+                  for name, description in PARAMETER_ARGUMENTS.items()]
+    return LaunchDescription(arguments + [OpaqueFunction(function=_node)])
