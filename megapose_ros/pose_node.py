@@ -48,6 +48,7 @@ from tf2_msgs.msg import TFMessage
 from vision_msgs.msg import Detection2DArray, Detection3DArray
 from visualization_msgs.msg import MarkerArray
 
+from megapose_core.geometry.camera import image_geometry_problem
 from megapose_core.openmp_env import prefer_short_openmp_spin
 from megapose_ros.flow import HeapTrimmer, KeyedThrottle, LatestSlot, RateMeter, StaleFrameGate
 from megapose_ros.frame_names import InstanceFrameNames
@@ -447,6 +448,10 @@ class PoseNode(Node):
                                       "subscribe to the rectified stream (image_rect)")
         if rgb.shape[:2] != (h, w):
             return self._problem("size_mismatch", f"image is {rgb.shape[1]}x{rgb.shape[0]} but camera_info is {w}x{h}")
+        # No pose, for new or tracked objects, from an image that cannot hold them: the tracks wait.
+        problem = image_geometry_problem(K, (h, w))
+        if problem:
+            return self._problem("frame_geometry", problem)
         depth = None
         if self.cfg["use_depth"]:
             try:

@@ -165,3 +165,14 @@ def test_bad_inputs_raise_clear_errors():
     T[0, 2, 3] = float("nan")
     with pytest.raises(ValueError, match="non-finite"):
         check_poses(T)
+
+
+def test_image_geometry_problems():
+    """Frames that cannot hold objects: a tiny image, a K of another image size."""
+    from megapose_core.geometry.camera import MIN_IMAGE_SIDE, image_geometry_problem
+    K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])
+    assert image_geometry_problem(K, (480, 640)) is None
+    assert "smaller than the smallest useful crop" in image_geometry_problem(K, (2, 2))
+    assert "smaller" in image_geometry_problem(K, (MIN_IMAGE_SIDE - 1, 640))
+    assert "principal point" in image_geometry_problem(K, (240, 320))
+    assert image_geometry_problem(np.array([[300.0, 0, 160], [0, 300, 120], [0, 0, 1]]), (240, 320)) is None

@@ -186,9 +186,22 @@ def test_installed_node_on_lmo(lmo_dir, small_runs, tmp_path):
             d = msgs["depth"]
             msgs["depth"] = numpy_to_image(np.full((d.height, d.width), np.nan, np.float32), "32FC1", d.header)
 
+        def tiny_image(msgs):   # 2x2 image and camera_info, the camera's usual K (principal point outside)
+            from msg_adapters.image import numpy_to_image
+            h = msgs["image"].header
+            msgs["image"] = numpy_to_image(np.zeros((2, 2, 3), np.uint8), "rgb8", h)
+            msgs["depth"] = numpy_to_image(np.ones((2, 2), np.float32), "32FC1", h)
+            msgs["camera_info"].width, msgs["camera_info"].height = 2, 2
+
+        def principal_point_outside(msgs):   # K of another image size
+            k = list(msgs["camera_info"].k)
+            k[2] = 3 * msgs["camera_info"].width
+            msgs["camera_info"].k = k
+
         bad = [(encoding_32fc3, "problems_image", 1), (size_mismatch, "problems_size_mismatch", 1),
                (zero_k, "problems_camera_info", 1), (nan_k, "problems_camera_info", 2),
-               (nan_depth, "problems_depth", 1)]
+               (nan_depth, "problems_depth", 1), (tiny_image, "problems_frame_geometry", 1),
+               (principal_point_outside, "problems_frame_geometry", 2)]
         bad_stamps = []
         for fix, key, count in bad:
             bad_stamps.append(send(5, [A, B], bad=fix))
@@ -204,7 +217,8 @@ def test_installed_node_on_lmo(lmo_dir, small_runs, tmp_path):
         v = diag_of(t)
         assert (v["last_stage"], v["estimate_steps"]) == ("track+estimate", "2"), v
         assert v["events_new"] == "3" and v["state"] == "ready", v
-        for key in ("problems_image", "problems_size_mismatch", "problems_camera_info", "problems_depth"):
+        for key in ("problems_image", "problems_size_mismatch", "problems_camera_info", "problems_depth",
+                    "problems_frame_geometry"):
             assert int(v[key]) >= 1, (key, v)
         good[t] = [A, B]
 

@@ -90,3 +90,25 @@ def K_crop_resize(K: torch.Tensor, boxes: torch.Tensor, crop_hw: tuple[int, int]
     new_K[:, 0, 2] = (out_w - 1) / 2 + sx * (K[:, 0, 2] - cj)
     new_K[:, 1, 2] = (out_h - 1) / 2 + sy * (K[:, 1, 2] - ci)
     return new_K
+
+
+MIN_IMAGE_SIDE = 32   # px: below this no crop of an object holds anything the pipeline can use
+
+
+def image_geometry_problem(K, hw: tuple[int, int]) -> str | None:
+    """Why an (H, W) image with intrinsics K [3, 3] cannot hold the objects of a scene, or None.
+
+    A frame gets no pose (for new or tracked objects) when its image is smaller than ``MIN_IMAGE_SIDE``
+    on a side, or when K's principal point lies outside it: K then belongs to another image size (a
+    resized or cropped stream with the original camera_info).
+    """
+    import numpy as np
+    H, W = (int(v) for v in hw)
+    K = np.asarray(K, dtype=np.float64).reshape(3, 3)
+    if min(H, W) < MIN_IMAGE_SIDE:
+        return f"image {W}x{H} is smaller than the smallest useful crop ({MIN_IMAGE_SIDE} px a side)"
+    cx, cy = K[0, 2], K[1, 2]
+    if not (0 <= cx < W and 0 <= cy < H):
+        return (f"K's principal point ({cx:.1f}, {cy:.1f}) lies outside the {W}x{H} image: the intrinsics "
+                "belong to another image size")
+    return None
