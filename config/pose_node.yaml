@@ -2,7 +2,8 @@
 # Use: pose_node --ros-args --params-file <this file>   (or the launch file's params_file argument).
 # Installed to share/megapose_ros/config/. '/**' applies to the node whatever its name or namespace.
 # Live (ros2 param set while running): score_threshold, n_refiner_iterations, track_refiner_iterations,
-# mode, publish_overlay, publish_tf, lost_after_frames. The others are read at start.
+# mode, publish_overlay, publish_tf, lost_after_frames, max_new_objects_per_frame. The others are read
+# at start.
 /**:
   ros__parameters:
     # Folder of object meshes: <label>.ply|obj|... or <label>/<one mesh file> (required).
@@ -10,7 +11,8 @@
     # Units of the mesh files: mm | m.
     mesh_units: "mm"
     # estimate: full estimate on every frame; track: refine each object from its previous pose, full
-    # estimate only for new or lost objects.
+    # estimate only for new or lost objects. Live; whether frames may go without detections
+    # (track_without_detections) is decided by the mode at start.
     mode: "estimate"
     # Torch device: cpu | cuda | cuda:N.
     device: "cpu"
@@ -45,6 +47,10 @@
     # Mode track: a tracked object is dropped after this many frames in a row whose detections have none
     # of its label (frames without any detections message do not count).
     lost_after_frames: 10
+    # Mode track: at most this many new objects get their (slow) full estimate per frame, the others on
+    # the next frames while the ones found are tracked: the first pose comes after one estimate. 0: all at
+    # once. Live.
+    max_new_objects_per_frame: 1
     # Mode track: re-initialise an object when the IoU between its detection box and the box of its
     # projected pose is below this.
     reinit_iou_threshold: 0.3

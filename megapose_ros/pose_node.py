@@ -100,6 +100,9 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "lost_after_frames": (10, "Mode track: a tracked object is dropped after this many frames in a row "
                           "whose detections have none of its label (frames without any detections message do "
                           "not count)."),
+    "max_new_objects_per_frame": (1, "Mode track: at most this many new objects get their (slow) full estimate "
+                                  "per frame, the others on the next frames while the ones found are tracked: "
+                                  "the first pose comes after one estimate. 0: all at once. Live."),
     "reinit_iou_threshold": (0.3, "Mode track: re-initialise an object when the IoU between its detection box "
                              "and the box of its projected pose is below this."),
     "track_without_detections": (True, "Mode track: a frame (image + camera_info) whose detections do not "
@@ -138,7 +141,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
 # Parameters that `ros2 param set` may change while the node runs (validated by _on_set_parameters); the
 # others are read once at start and refused at run time.
 LIVE_PARAMETERS = ("score_threshold", "n_refiner_iterations", "track_refiner_iterations", "mode", "publish_overlay",
-                   "publish_tf", "lost_after_frames")
+                   "publish_tf", "lost_after_frames", "max_new_objects_per_frame")
 
 
 class ConfigError(ValueError):
@@ -167,6 +170,7 @@ class PoseNode(Node):
         self._image_arrival_ns: dict[int, int] = {}   # stamp -> wall time of the image callback (bounded)
         self._input_delay_s = self._queue_wait_s = float("nan")
         self._n_objects = 0
+        self._waiting = 0   # new objects whose first estimate waits for a later frame
         self._stage = ""  # of the last processed frame: estimate | track | track+estimate | idle
         self._last_frame_stamp_ns = -1
         self._steps: Counter = Counter()  # estimate_steps, track_steps, frames_without_detections
@@ -253,6 +257,7 @@ class PoseNode(Node):
             (cfg["n_refiner_iterations"] >= 0, "n_refiner_iterations must be >= 0"),
             (cfg["track_refiner_iterations"] >= 0, "track_refiner_iterations must be >= 0"),
             (cfg["lost_after_frames"] >= 1, "lost_after_frames must be >= 1"),
+            (cfg["max_new_objects_per_frame"] >= 0, "max_new_objects_per_frame must be >= 0"),
             (0.0 <= cfg["reinit_iou_threshold"] <= 1.0, "reinit_iou_threshold must be in [0, 1]"),
             (cfg["sync_tolerance_s"] >= 0, "sync_tolerance_s must be >= 0"),
             (cfg["detections_timeout_s"] >= 0, "detections_timeout_s must be >= 0"),
@@ -284,6 +289,7 @@ class PoseNode(Node):
             "track_refiner_iterations": (lambda v: v >= 0, "must be >= 0"),
             "mode": (lambda v: v in ("estimate", "track"), "must be estimate or track"),
             "lost_after_frames": (lambda v: v >= 1, "must be >= 1"),
+            "max_new_objects_per_frame": (lambda v: v >= 0, "must be >= 0"),
         }
         for p in params:
             if p.name not in LIVE_PARAMETERS:
@@ -367,7 +373,7 @@ class PoseNode(Node):
             est, mode=cfg["mode"], score_threshold=cfg["score_threshold"], lost_after_frames=cfg["lost_after_frames"],
             reinit_iou_threshold=cfg["reinit_iou_threshold"], n_refiner_iterations=cfg["n_refiner_iterations"],
             track_refiner_iterations=cfg["track_refiner_iterations"],
-            make_detection=Detection)
+            max_new_objects_per_frame=cfg["max_new_objects_per_frame"], make_detection=Detection)
         self._mesh_resources = self._find_mesh_resources()
 
     def _find_mesh_resources(self) -> dict:
@@ -498,6 +504,7 @@ class PoseNode(Node):
         with self._lock:
             self._frames_processed += 1
             self._n_objects = len(out.objects)
+            self._waiting = out.waiting
             self._stage = "+".join(n for n, on in (("track", tracked), ("estimate", estimated)) if on) or "idle"
             self._last_frame_stamp_ns = stamp.sec * 1_000_000_000 + stamp.nanosec
             self._steps["track_steps"] += int(tracked)
@@ -558,6 +565,7 @@ class PoseNode(Node):
                 "messages_dropped_sync": sync.total_dropped(),
                 "sets_matched": sync.matched,
                 "objects": self._n_objects,
+                "objects_waiting_first_estimate": self._waiting,
                 "last_stage": self._stage,
                 "last_frame_stamp_ns": self._last_frame_stamp_ns,
                 "estimate_steps": self._steps["estimate_steps"],

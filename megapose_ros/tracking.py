@@ -9,7 +9,9 @@ Per frame, given the 2D detections (label, box, score):
     box of its new pose and the detection box disagree (IoU < reinit_iou_threshold);
   * a track without a detection is kept on its tracked pose, and dropped when its score < score_threshold
     or after lost_after_frames frames in a row without a detection;
-  * a detection that no track claims starts a new track (full estimate).
+  * a detection that no track claims starts a new track (full estimate); with max_new_objects_per_frame > 0, at
+    most that many per frame (the best-scored first), the others waiting for the next frames, so the
+    first pose comes after one estimate and the objects already found are tracked meanwhile.
   A frame without any detector output (`detections=None`: the detector is slower than the camera) only
   refines the live tracks: a track is dropped when its score < score_threshold, and its count of frames
   without a detection is left as it is (the detector said nothing about it).
@@ -57,11 +59,13 @@ class Track:
 class FrameOutput:
     """Result of one frame: the objects to publish, the problems met (one line each), event counts
     (new, tracked, reinit_low_score, reinit_iou, reinit_error, lost_no_detection, lost_low_score,
-    lost_error, estimate_failed) and wall times in seconds (estimate_s, track_s)."""
+    lost_error, estimate_failed) and wall times in seconds (estimate_s, track_s); ``waiting``: detections
+    of new objects left for the next frames (``max_new_objects_per_frame``)."""
     objects: list[Track]
     problems: list[str] = field(default_factory=list)
     events: Counter = field(default_factory=Counter)
     timings: dict[str, float] = field(default_factory=dict)
+    waiting: int = 0
 
 
 def box_iou(a: Box | None, b: Box | None) -> float:
@@ -133,7 +137,7 @@ class PoseTracker:
 
     def __init__(self, estimator: Any, mode: str = "track", score_threshold: float = 0.3,
                  lost_after_frames: int = 10, reinit_iou_threshold: float = 0.3, n_refiner_iterations: int = 5,
-                 track_refiner_iterations: int = 1,
+                 track_refiner_iterations: int = 1, max_new_objects_per_frame: int = 0,
                  make_detection: Callable[[str, Box, float | None], Any] = _Detection):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -146,6 +150,7 @@ class PoseTracker:
         self.reinit_iou_threshold = float(reinit_iou_threshold)
         self.n_refiner_iterations = int(n_refiner_iterations)
         self.track_refiner_iterations = int(track_refiner_iterations)
+        self.max_new_objects_per_frame = int(max_new_objects_per_frame)
         self.make_detection = make_detection
         self.tracks: list[Track] = []
         self._next_id = 1
@@ -247,7 +252,14 @@ class PoseTracker:
                 kept.append(replace(track, TCO=TCO, score=score, det_box=det_box, pose_box=box,
                                     frames_without_detection=missed, source="track"))
                 out.events["tracked"] += 1
-        to_estimate += [(None, dets[di]) for di in unpaired]
+        new = [dets[di] for di in unpaired]
+        if self.mode == "track" and self.max_new_objects_per_frame > 0 and len(new) > self.max_new_objects_per_frame:
+            # A first pose soon rather than all at once: the best-scored new objects now, the others on the
+            # next frames, while the objects found so far are tracked.
+            new.sort(key=lambda d: -(d.score if d.score is not None else 1.0))
+            out.waiting = len(new) - self.max_new_objects_per_frame
+            new = new[:self.max_new_objects_per_frame]
+        to_estimate += [(None, d) for d in new]
 
         if to_estimate:
             t0 = time.perf_counter()

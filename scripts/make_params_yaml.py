@@ -24,7 +24,8 @@ def main() -> None:
              "# Use: pose_node --ros-args --params-file <this file>   (or the launch file's params_file argument).",
              "# Installed to share/megapose_ros/config/. '/**' applies to the node whatever its name or namespace.",
              "# Live (ros2 param set while running): score_threshold, n_refiner_iterations, track_refiner_iterations,",
-             "# mode, publish_overlay, publish_tf, lost_after_frames. The others are read at start.",
+             "# mode, publish_overlay, publish_tf, lost_after_frames, max_new_objects_per_frame. The others are read",
+             "# at start.",
              "/**:", "  ros__parameters:"]
     for name, (default, description) in PARAMETERS.items():
         lines += ["    # " + line for line in textwrap.wrap(description, 100)]

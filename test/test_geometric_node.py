@@ -49,7 +49,7 @@ def test_node_geometric_estimates_tracks_and_recovers_after_reset(tmp_path):
                 assert "runs the training-free RGB-D model 'geometric'" in node.log_text()
             stamp = 1_700_000_000 * 1_000_000_000
 
-            def send(i, with_boxes=True, depth_mm=False):
+            def send(i, with_boxes=True, depth_mm=False, expect=None):
                 nonlocal stamp
                 stamp += 100_000_000
                 boxes = [(o["label"], tuple(float(v) for v in o["bbox_obj"]), 1.0)
@@ -61,7 +61,7 @@ def test_node_geometric_estimates_tracks_and_recovers_after_reset(tmp_path):
                 client.publish(msgs)
                 result = client.wait_frame(stamp, WAIT_S)
                 assert result is not None, (i, client.diagnostics, node.log_text()[-2000:])
-                assert sorted(o["label"] for o in result.objects) == sorted(labels)
+                assert len(result.objects) == (len(labels) if expect is None else expect), result.objects
                 for label, (e_t, e_r) in _errors(result, ex.frames[i]).items():
                     assert e_t < 5 and e_r < 3, (i, label, e_t, e_r)
                 for o in result.objects:
@@ -73,14 +73,23 @@ def test_node_geometric_estimates_tracks_and_recovers_after_reset(tmp_path):
                 assert v is not None, client.diagnostics
                 return int(v["estimate_steps"]), int(v["track_steps"])
 
-            ids = send(0)
+            # One new object's full estimate per frame (max_new_objects_per_frame = 1): the first pose
+            # after one estimate; the others follow while the ones found are tracked.
+            first = send(0, expect=1)
             assert steps() == (1, 0)
-            assert send(1) == ids and send(2, with_boxes=False) == ids     # tracked, with and without boxes
-            assert steps() == (1, 2)
+            assert int(client.diagnostics["objects_waiting_first_estimate"]) == 2
+            second = send(1, expect=2)
+            assert second.items() >= first.items()
+            ids = send(2)
+            assert ids.items() >= second.items() and steps() == (3, 2)
+            assert int(client.diagnostics["objects_waiting_first_estimate"]) == 0
+            assert send(3) == ids and send(4, with_boxes=False) == ids     # tracked, with and without boxes
+            assert steps() == (3, 4)
             assert client.reset()
-            new_ids = send(3)                                              # estimated again from the boxes
-            assert steps() == (2, 2) and set(new_ids.values()).isdisjoint(ids.values())
-            assert send(4, depth_mm=True) == new_ids and steps() == (2, 3)
+            new_ids = send(5, expect=1)                                   # estimated again from the boxes
+            assert steps() == (4, 4) and set(new_ids.values()).isdisjoint(ids.values())
+            new_ids = send(6, depth_mm=True, expect=2)
+            assert steps() == (5, 5)
     finally:
         code, _ = node.stop()
     assert code == 0, node.log_text()[-3000:]

@@ -60,6 +60,7 @@ def node_params(meshes_dir, runs, **extra):
             "n_refiner_iterations": 1, "track_refiner_iterations": 1, "lost_after_frames": 2,
             # random networks: keep every track (no re-initialisation from a low score or a box mismatch)
             "score_threshold": 0.0, "reinit_iou_threshold": 0.0,
+            "max_new_objects_per_frame": 0,   # both objects estimated on the first frame
             "diagnostics_period_s": 0.2, "warn_throttle_s": 0.5, **extra}
 
 

@@ -59,7 +59,7 @@ def test_node_publishes_object_frames_on_tf(tmp_path):
     # tracks kept whatever their score.
     params = {"meshes_dir": str(ex.meshes_dir), "model": "geometric", "use_depth": True, "mode": "track",
               "so3_grid_size": 72, "n_refiner_iterations": 1, "reliable_qos": True, "score_threshold": 0.0,
-              "reinit_iou_threshold": 0.0, "tf_prefix": "obj/"}
+              "reinit_iou_threshold": 0.0, "tf_prefix": "obj/", "max_new_objects_per_frame": 0}
     node = PoseNodeProcess(params, ros_process_env(domain), executable=NODE_EXE, log_path=tmp_path / "node.log")
     received = []
     context = rclpy.Context()

@@ -259,3 +259,24 @@ def test_overlay_draws_in_front_objects_only():
     assert img[240 - 30:240 + 30, 320 - 30:320 + 30].any()
     behind = draw_overlay(RGB, K, [("mug", pose_at(0, 0, -1.0), EXTENTS["mug"], None)])
     assert not behind.any()
+
+
+def test_new_objects_wait_for_later_frames_while_the_found_are_tracked(est):
+    """max_new_objects_per_frame = 1: the best-scored new object first, one more per frame, the found
+    ones tracked meanwhile; mode estimate is not limited."""
+    est.scene = [("mug", pose_at(0.0, 0.0, 1.0)), ("mug", pose_at(0.3, 0.0, 1.0)), ("mug", pose_at(-0.3, 0.0, 1.0))]
+    dets = [det("mug", est.scene[0][1], 0.5), det("mug", est.scene[1][1], 0.9), det("mug", est.scene[2][1], 0.7)]
+    tr = make(est, max_new_objects_per_frame=1)
+    out = tr.step(RGB, K, dets)
+    assert [o.TCO[0, 3] for o in out.objects] == [0.3] and out.waiting == 2     # score 0.9 first
+    assert kinds(est) == ["estimate"] and len(est.calls[0][1]) == 1
+    out = tr.step(RGB, K, dets)
+    assert sorted(o.TCO[0, 3] for o in out.objects) == [-0.3, 0.3] and out.waiting == 1
+    assert kinds(est)[1:] == ["track", "estimate"]
+    out = tr.step(RGB, K, dets)
+    assert len(out.objects) == 3 and out.waiting == 0
+    out = tr.step(RGB, K, dets)
+    assert len(out.objects) == 3 and kinds(est)[-1] == "track" and out.waiting == 0
+    # 0 = every new object at once; mode estimate estimates every detection on every frame.
+    assert len(make(est, max_new_objects_per_frame=0).step(RGB, K, dets).objects) == 3
+    assert len(make(est, mode="estimate", max_new_objects_per_frame=1).step(RGB, K, dets).objects) == 3

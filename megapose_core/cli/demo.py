@@ -125,7 +125,9 @@ def run(args) -> int:
               "refiner_run_dir": args.refiner_run_dir, "labels": labels, "so3_grid_size": args.so3_grid_size,
               "n_refiner_iterations": args.n_refiner_iterations, "device": args.device, "dtype": args.dtype,
               "num_threads": args.num_threads, "reliable_qos": True, "diagnostics_period_s": 0.5,
-              "use_depth": use_depth}
+              "use_depth": use_depth,
+              # every object of frame 0 at once: the demo waits for each frame's poses before the next
+              "max_new_objects_per_frame": 0}
     if model.startswith("random"):  # random weights give meaningless scores: keep the tracks instead of re-estimating
         params.update(score_threshold=0.0, reinit_iou_threshold=0.0)
     print(f"megapose-demo: {n_frames} frames of the bundled example, objects {', '.join(labels)}, "
