@@ -17,7 +17,8 @@ def test_node_benchmark_short_run(tmp_path, monkeypatch):
     bench_node.add_arguments(parser)
     args = parser.parse_args(["--soak-minutes", "0.05", "--so3-grid-size", "72", "--n-refiner-iterations", "1",
                               "--coarse-run-dir", str(tmp_path / "c"), "--refiner-run-dir", str(tmp_path / "r"),
-                              "--domain-id", str(random.randint(100, 199)), "--startup-timeout-s", "120"])
+                              "--domain-id", str(random.randint(100, 199)), "--startup-timeout-s", "120",
+                              "--skip-first-pose"])
     r = bench_node.run(args)
     for key in ("track_hz", "latency_ms_median", "estimate_latency_ms", "dropped_frames", "rss_mb"):
         assert key in r, r
@@ -36,3 +37,22 @@ def test_node_benchmark_short_run(tmp_path, monkeypatch):
     assert r["rss_anon_mb_end"] + r["rss_shmem_mb_end"] < r["rss_mb_end"], r
     # skipped stale frames are part of the dropped ones (never more than 1 in 2 in a row: see StaleFrameGate)
     assert r["skip_stale_frames"] is True and 0 <= r["node_frames_skipped_stale"] <= r["dropped_frames"], r
+    assert "first_pose_s" not in r
+
+
+@pytest.mark.timeout(240)
+def test_first_pose_phase_on_a_multi_object_lmo_frame(monkeypatch, lmo_dir):
+    """The geometric model on LM-O image 3: the first pose after one object's estimate, all objects later."""
+    import json
+    from megapose_core.benchmarks import node as bench_node
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    parser = argparse.ArgumentParser()
+    bench_node.add_arguments(parser)
+    args = parser.parse_args(["--so3-grid-size", "72", "--n-refiner-iterations", "2", "--rate-hz", "10",
+                              "--data", str(lmo_dir.parents[1]), "--domain-id", str(random.randint(100, 198)),
+                              "--startup-timeout-s", "120", "--first-pose-timeout-s", "150"])
+    r = bench_node.first_pose_phase(args, "geometric", use_depth=True, local=True)
+    infos = json.loads((lmo_dir / "test/000002/scene_gt_info.json").read_text())["3"]
+    assert r["first_pose_n_objects"] == sum(i["visib_fract"] >= 0.3 for i in infos) >= 3
+    print(r)
+    assert 0 < r["first_pose_s"] < r["all_objects_s"], r

@@ -7,12 +7,21 @@ every N``: also every N-th frame), the other frames are tracked without detectio
 track_without_detections). Input QoS is best effort, as from a camera driver (``--reliable`` for reliable),
 over the shared-memory transport profile of ``megapose_ros.client`` (``--builtin-transport``: Fast DDS's
 defaults, which lose most large best-effort samples between processes here).
+
+Then, with the LM-O data (``--data`` or ``../shared``), a second node on a real multi-object frame (LM-O
+image 3 of scene 2, the GT boxes of the objects at least 30 % visible, sent at ``--rate-hz``):
+``first_pose_s`` (first image -> first pose) and ``all_objects_s`` (-> a pose of every object); the node
+estimates new objects a few per frame (``max_new_objects_per_frame``) while tracking the found ones.
+``--skip-first-pose`` leaves it out.
 """
 from __future__ import annotations
 
+import json
+import os
 import random
 import statistics
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -54,6 +63,12 @@ def add_arguments(parser) -> None:
                         help="Fast DDS built-in transports instead of megapose_ros.client's shared-memory profile")
     parser.add_argument("--domain-id", type=int, default=None, help="ROS domain (default: random in 100-199)")
     parser.add_argument("--startup-timeout-s", type=float, default=600.0)
+    parser.add_argument("--data", default=None, help="a shared/ folder holding data/lmo (first-pose phase)")
+    parser.add_argument("--first-pose-timeout-s", type=float, default=600.0,
+                        help="longest wait for a pose of every object in the first-pose phase")
+    parser.add_argument("--skip-first-pose", action="store_true",
+                        help="skip the first-pose phase (LM-O image 3, several objects: first_pose_s, "
+                             "all_objects_s)")
 
 
 def _restamp(msgs: dict, stamp_ns: int) -> None:
@@ -82,6 +97,79 @@ def _resolve_model(model: str) -> str:
         return model
     from ..models.embedded import embedded_run_dirs
     return "default" if all((d / "checkpoint.pth.tar").is_file() for d in embedded_run_dirs()) else "random"
+
+
+def _lmo_frame(data: str | None):
+    """(meshes_dir, rgb, depth metres, K, [(label, box)] of the objects at least 30 % visible) of LM-O image 3
+    of scene 2, or None without the data."""
+    import cv2
+    candidates = [data, os.environ.get("MEGAPOSE_SHARED_DIR"), Path(__file__).resolve().parents[2].parent / "shared"]
+    for c in candidates:
+        scene = Path(c) / "data/lmo/test/000002" if c else None
+        if scene is None or not (scene / "rgb/000003.png").is_file():
+            continue
+        cam = json.loads((scene / "scene_camera.json").read_text())["3"]
+        gts = json.loads((scene / "scene_gt.json").read_text())["3"]
+        infos = json.loads((scene / "scene_gt_info.json").read_text())["3"]
+        rgb = cv2.imread(str(scene / "rgb/000003.png"))[:, :, ::-1].copy()
+        depth = (cv2.imread(str(scene / "depth/000003.png"), cv2.IMREAD_UNCHANGED).astype(np.float32)
+                 * float(cam.get("depth_scale", 1.0)) / 1000)
+        boxes = []
+        for g, info in zip(gts, infos):
+            x, y, w, h = info["bbox_visib"]
+            if info["visib_fract"] >= 0.3 and w > 0 and h > 0:
+                boxes.append((f"obj_{g['obj_id']:06d}", (float(x), float(y), float(x + w), float(y + h))))
+        return Path(c) / "data/lmo/models", rgb, depth, np.asarray(cam["cam_K"], dtype=np.float64).reshape(3, 3), boxes
+    return None
+
+
+def first_pose_phase(args, model: str, use_depth: bool, local: bool) -> dict:
+    """Time from the first image of a multi-object real frame to the first pose and to a pose of every
+    object (the node estimating new objects a few per frame while tracking the found ones), the frame sent
+    again at ``--rate-hz`` with its boxes. {} without the LM-O data."""
+    from megapose_ros.client import PoseNodeClient, PoseNodeProcess, frame_messages, ros_process_env
+    scene = _lmo_frame(args.data)
+    if scene is None:
+        return {}
+    meshes_dir, rgb, depth, K, boxes = scene
+    labels = sorted({label for label, _ in boxes})
+    domain = (args.domain_id if args.domain_id is not None else random.randint(100, 199)) + 1
+    params = {"meshes_dir": str(meshes_dir), "mode": "track", "model": model, "models_dir": args.models_dir,
+              "coarse_run_dir": args.coarse_run_dir, "refiner_run_dir": args.refiner_run_dir, "labels": labels,
+              "so3_grid_size": args.so3_grid_size, "n_refiner_iterations": args.n_refiner_iterations,
+              "device": args.device, "dtype": args.dtype, "num_threads": args.threads, "use_depth": use_depth,
+              "reliable_qos": True, "diagnostics_period_s": 0.2}
+    if args.score_threshold is not None:
+        params["score_threshold"] = float(args.score_threshold)
+    node = PoseNodeProcess(params, ros_process_env(domain, local_transport=local))
+    out = {"first_pose_scene": "lmo scene 2 image 3", "first_pose_n_objects": len(boxes)}
+    try:
+        with PoseNodeClient(domain, reliable=True, use_depth=use_depth, name="megapose_bench_first_pose",
+                            local_transport=local) as client:
+            if client.wait_ready(args.startup_timeout_s) != "ready":
+                raise RuntimeError(f"first-pose node not ready: {client.diagnostics.get('last_error')}")
+            msgs = frame_messages(0, rgb, K, [(l, b, 1.0) for l, b in boxes], depth if use_depth else None,
+                                  "camera_optical")
+            t0 = time.monotonic()
+            first = every = None
+            k = 0
+            while time.monotonic() - t0 < args.first_pose_timeout_s and every is None:
+                _restamp(msgs, time.time_ns())
+                client.publish(msgs)
+                k += 1
+                time.sleep(max(0.0, t0 + k / args.rate_hz - time.monotonic()))
+                counts = [(f.received_monotonic, len(f.objects)) for f in list(client.frames.values())
+                          if f.detections is not None and f.detections.detections]
+                if counts and first is None:
+                    first = min(t for t, _ in counts) - t0
+                done = [t for t, n in counts if n >= len(boxes)]
+                if done:
+                    every = min(done) - t0
+            out["first_pose_s"] = round(first, 2) if first is not None else None
+            out["all_objects_s"] = round(every, 2) if every is not None else None
+    finally:
+        node.stop()
+    return out
 
 
 def run(args) -> dict:
@@ -237,4 +325,6 @@ def run(args) -> dict:
         result["rss_samples_mb"] = [round(m["rss"], 1) for _, m in rss_samples]
     result["node_exit_code"], result["node_stop_s"] = code, round(stop_s, 2)
     result["node_log"] = str(node.log_path)
+    if not args.skip_first_pose:
+        result.update(first_pose_phase(args, model, use_depth, local))
     return result
