@@ -347,20 +347,9 @@ class PoseEstimator:
             raise ValueError(f"n_refiner_iterations must be >= 0, got {n_refiner_iterations}")
         rescore = self.settings.track_rescore if rescore is None else bool(rescore)
         obs = self._observation(rgb, K, depth)
-        prev = [(label, np.asarray(T, dtype=np.float64)) for label, T in previous]
-        results = [PoseEstimate(label=l, TCO=None) for l, _ in prev]
-        keep = []
-        for i, (label, T) in enumerate(prev):
-            if label not in self.mesh_db:
-                results[i].error = f"unknown label {label!r}"
-            elif T.shape != (4, 4) or not np.isfinite(T).all() or T[2, 3] <= 0:
-                results[i].error = "previous pose is not a finite pose in front of the camera"
-            else:
-                keep.append(i)
+        results, keep, labels, TCO = check_previous_poses(previous, self.mesh_db)
         if not keep:
             return results
-        labels = [prev[i][0] for i in keep]
-        TCO = torch.tensor(np.stack([prev[i][1] for i in keep]), dtype=torch.float32)
         ids = torch.zeros(len(keep), dtype=torch.long)
         t = time.perf_counter()
         if rescore or n_iter == 0 or not self.scorer_reads_refiner_input:
@@ -427,3 +416,23 @@ def check_detection(det: Detection, hw: tuple[int, int], mesh_db: MeshDatabase) 
     if x2 <= 0 or y2 <= 0 or x1 >= W or y1 >= H:
         return f"box {det.box!r} lies outside the {W}x{H} image"
     return None
+
+
+def check_previous_poses(previous: Iterable[tuple[str, np.ndarray]], mesh_db: MeshDatabase
+                         ) -> tuple[list[PoseEstimate], list[int], list[str], torch.Tensor]:
+    """The tracked objects a tracking step can refine: (one result per object, with ``error`` set for the
+    unusable ones — unknown label, a pose that is not finite or not in front of the camera —, indices of
+    the usable ones, their labels, their poses [B, 4, 4] float32)."""
+    prev = [(label, np.asarray(T, dtype=np.float64)) for label, T in previous]
+    results = [PoseEstimate(label=label, TCO=None) for label, _ in prev]
+    keep = []
+    for i, (label, T) in enumerate(prev):
+        if label not in mesh_db:
+            results[i].error = f"unknown label {label!r}"
+        elif T.shape != (4, 4) or not np.isfinite(T).all() or T[2, 3] <= 0:
+            results[i].error = "previous pose is not a finite pose in front of the camera"
+        else:
+            keep.append(i)
+    labels = [prev[i][0] for i in keep]
+    TCO = torch.tensor(np.stack([prev[i][1] for i in keep]) if keep else np.zeros((0, 4, 4)), dtype=torch.float32)
+    return results, keep, labels, TCO

@@ -34,7 +34,7 @@ from ..geometry.transforms import normalize_T
 from ..hypotheses import DEFAULT_SO3_GRID_SIZE, load_so3_grid, poses_from_boxes_autodepth
 from ..meshes import MeshDatabase, simplified_mesh
 from .depth_agreement import box_iou, depth_agreement, depth_shift, grid_masked_boxes, masked_boxes
-from .estimator import Detection, PoseEstimate, check_detection
+from .estimator import Detection, PoseEstimate, check_detection, check_previous_poses
 from .projective_icp import align_to_depth, observed_at, surface_from_depth
 
 MODEL_NAME = "geometric"
@@ -418,20 +418,9 @@ class GeometricPoseEstimator:
         if n_rounds < 0:
             raise ValueError(f"n_refiner_iterations must be >= 0, got {n_refiner_iterations}")
         depth, K = self._inputs(rgb, K, depth)
-        prev = [(label, np.asarray(T, dtype=np.float64)) for label, T in previous]
-        results = [PoseEstimate(label=l, TCO=None) for l, _ in prev]
-        keep = []
-        for i, (label, T) in enumerate(prev):
-            if label not in self.mesh_db:
-                results[i].error = f"unknown label {label!r}"
-            elif T.shape != (4, 4) or not np.isfinite(T).all() or T[2, 3] <= 0:
-                results[i].error = "previous pose is not a finite pose in front of the camera"
-            else:
-                keep.append(i)
+        results, keep, labels, TCO = check_previous_poses(previous, self.mesh_db)
         if not keep:
             return results
-        labels = [prev[i][0] for i in keep]
-        TCO = torch.tensor(np.stack([prev[i][1] for i in keep]), dtype=torch.float32)
         K_t = torch.as_tensor(K, dtype=torch.float32)
         boxes = self.project_boxes(labels, TCO, K_t)
         crops = [self._crop(b.tolist(), K) for b in boxes]
