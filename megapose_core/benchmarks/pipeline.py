@@ -71,7 +71,6 @@ def cpu_flags() -> str:
 
 
 def run(args) -> dict:
-    import torch
     from ..inference.estimator import Detection, PoseEstimator
     from ..inference.runtime import configure_runtime, resolve_dtype
     from ..models.embedded import GEOMETRIC_NAME, embedded_model_installed
