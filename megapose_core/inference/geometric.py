@@ -207,7 +207,7 @@ class GeometricPoseEstimator:
         return out
 
     # -- stages ------------------------------------------------------------------------------------
-    def _place_at_depth(self, TCO: torch.Tensor, label: str, depth: np.ndarray, box, K: np.ndarray) -> torch.Tensor:
+    def _place_at_depth(self, TCO: torch.Tensor, label: str, depth: np.ndarray, box) -> torch.Tensor:
         """Move hypotheses [M, 4, 4] along their ray so that the front of the mesh (20th percentile of the
         rotated points' depth) lies at the median observed depth of the box's central part."""
         x1, y1, x2, y2 = (float(b) for b in box)
@@ -262,7 +262,7 @@ class GeometricPoseEstimator:
         points = self.mesh_db.sample_points([label], N_POINTS)
         TCO = poses_from_boxes_autodepth(box_t[None].expand(M, 4), points.expand(M, -1, -1),
                                          K_t[None].expand(M, 3, 3), grid)
-        TCO = self._place_at_depth(TCO, label, depth, box, K)
+        TCO = self._place_at_depth(TCO, label, depth, box)
         TCO = self._align_to_box(TCO, label, box_t, K_t, depth.shape)
         crop = self._crop(box, K)
         observed = self._sample(depth, crop)
