@@ -22,6 +22,7 @@ agreement (no box term: the tracker compares boxes itself). Scores are in [0, 1]
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -70,7 +71,6 @@ class GeometricSettings:
         min_box_depth_pixels: fewer valid depth pixels in the box: auto-depth placement only.
         coarse_max_faces: the coarse renders draw the mesh decimated to this many faces (per-vertex
             work dominates them; ICP and scores use the full mesh).
-        progress: unused (the stages are short); kept for :class:`InferenceSettings` compatibility.
     """
 
     so3_grid_size: int = DEFAULT_SO3_GRID_SIZE
@@ -86,26 +86,24 @@ class GeometricSettings:
     track_icp_iterations: int = 8
     min_box_depth_pixels: int = 30
     coarse_max_faces: int = 2000
-    progress: bool = False
 
 
 @dataclasses.dataclass
 class _Crop:
-    """A crop of the image resampled to (h, w): ``box`` [4] image pixels, ``K`` [3, 3] of the crop,
+    """A crop of the image resampled to (h, w): ``K`` [3, 3] of the crop,
     ``cols`` [w] and ``rows`` [h] image coordinates of the crop pixel centres (``u``, ``v`` [h·w] per
     pixel), ``pixel`` [2] crop pixel size in image pixels."""
 
-    box: torch.Tensor
     K: torch.Tensor
     cols: torch.Tensor
     rows: torch.Tensor
     pixel: torch.Tensor
 
-    @property
+    @functools.cached_property
     def u(self) -> torch.Tensor:
         return self.cols.repeat(self.rows.shape[0])
 
-    @property
+    @functools.cached_property
     def v(self) -> torch.Tensor:
         return self.rows.repeat_interleave(self.cols.shape[0])
 
@@ -193,7 +191,7 @@ class GeometricPoseEstimator:
         sx, sy = w / width, h / height
         cols = (torch.arange(w, dtype=torch.float64) - (w - 1) / 2) / sx + cx
         rows = (torch.arange(h, dtype=torch.float64) - (h - 1) / 2) / sy + cy
-        return _Crop(crop_box, K_c, cols, rows, torch.tensor([1 / sx, 1 / sy]))
+        return _Crop(K_c, cols, rows, torch.tensor([1 / sx, 1 / sy]))
 
     @staticmethod
     def _sample(depth: np.ndarray, crop: _Crop) -> torch.Tensor:
