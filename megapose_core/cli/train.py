@@ -1,4 +1,4 @@
-"""``megapose-train``: training tools; sub-commands ``data`` (synthetic BOP scenes), later ``refiner``, ``coarse``.
+"""``megapose-train``: training tools; sub-commands ``data`` (synthetic BOP scenes), ``refiner``, ``coarse``, ``holdout``.
 
     megapose-train data --out DIR --n-scenes N --images-per-scene M --seed S [--split train|holdout]
                         [--resolution 480 640] [--max-objects K] ...
@@ -31,6 +31,11 @@ def add_data_arguments(p: argparse.ArgumentParser) -> None:
                    help="objects without GT per scene at most")
     p.add_argument("--rgb-format", choices=("png", "jpg"), default=d.rgb_format)
     p.add_argument("--n-procedural", type=int, default=d.n_procedural, help="procedural objects in the catalogue")
+    p.add_argument("--placement", choices=("physics", "stable"), default=d.placement,
+                   help="physics: pybullet drops objects into a pile; stable: no physics engine, stable poses "
+                        "side by side (machines without pybullet)")
+    p.add_argument("--max-minutes", type=float, default=None,
+                   help="start no new scene after M minutes (at least one scene is made; rerun to go on)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -41,11 +46,12 @@ def run_data(args: argparse.Namespace) -> int:
                                  resolution=tuple(args.resolution), min_objects=args.min_objects,
                                  max_objects=args.max_objects, min_distractors=args.min_distractors,
                                  max_distractors=args.max_distractors, rgb_format=args.rgb_format,
-                                 n_procedural=args.n_procedural)
+                                 n_procedural=args.n_procedural, placement=args.placement)
         if args.n_scenes < 0 or args.first_scene < 0:
             raise ValueError("--n-scenes and --first-scene must be >= 0")
         stats = generate_dataset(args.out, args.n_scenes, config, first_scene=args.first_scene,
-                                 progress=not args.no_progress)
+                                 progress=not args.no_progress,
+                                 max_seconds=None if args.max_minutes is None else 60 * args.max_minutes)
     except ValueError as exc:
         print(f"megapose-train data: error: {exc}", file=sys.stderr)
         return 2
@@ -69,6 +75,10 @@ SUBCOMMANDS = {
     "coarse": (_lazy("megapose_core.training.coarse_training", "add_arguments"),
                _lazy("megapose_core.training.coarse_training", "run"),
                "train a coarse model (1 positive vs. many negatives, binary cross-entropy; torchrun/DDP ready)"),
+    "holdout": (_lazy("megapose_core.training.holdout_eval", "add_arguments"),
+                _lazy("megapose_core.training.holdout_eval", "run"),
+                "evaluate a run on held-out synthetic objects (refiner errors after 1 / 5 iterations, coarse "
+                "top-1); appends RUN/holdout.csv, draws holdout_curves.png"),
 }
 
 

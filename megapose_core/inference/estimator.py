@@ -136,8 +136,8 @@ class PoseEstimator:
             model: "default" (the embedded model; with ``use_depth`` and no embedded model installed, the
                 geometric model), "geometric" (training-free RGB-D: returns a
                 :class:`~megapose_core.inference.geometric.GeometricPoseEstimator`, needs ``use_depth``), "random" (smoke mode: random weights, ResNet-34 as the
-                official networks), "random:<backbone_str>" (random weights of another backbone, e.g.
-                ``random:resnet18_width=0.25`` to time a small network), or an official
+                official networks), "random:<backbone_str>[@<H>x<W>]" (random weights of another backbone and
+                crop size, e.g. ``random:resnet18_width=0.25@120x160``, the embedded model's, to time it), or an official
                 name (``megapose-1.0-RGB``, ``-RGBD``, ``-RGB-multi-hypothesis``, ``-RGB-multi-hypothesis-icp``)
                 resolved in ``models_dir``.
             use_depth: depth images will be given: ICP on depth when the model asks for it (named ``-icp``);
@@ -172,9 +172,9 @@ class PoseEstimator:
             coarse, refiner = load_pose_model(coarse_run_dir, device=device), load_pose_model(refiner_run_dir, device=device)
             model = f"{Path(coarse_run_dir).name}+{Path(refiner_run_dir).name}"
         elif model == "random" or model.startswith("random:"):
-            backbone = model.split(":", 1)[1] if ":" in model else "vanilla_resnet34"
-            coarse = random_pose_model("coarse", seed=0, backbone_str=backbone)
-            refiner = random_pose_model("refiner", seed=1, backbone_str=backbone)
+            backbone, render_size = parse_random_model(model)
+            coarse = random_pose_model("coarse", seed=0, backbone_str=backbone, render_size=render_size)
+            refiner = random_pose_model("refiner", seed=1, backbone_str=backbone, render_size=render_size)
         elif model == "default":
             from ..models.embedded import load_default_model
             coarse, refiner = load_default_model(device=device)
@@ -436,3 +436,20 @@ def check_previous_poses(previous: Iterable[tuple[str, np.ndarray]], mesh_db: Me
     labels = [prev[i][0] for i in keep]
     TCO = torch.tensor(np.stack([prev[i][1] for i in keep]) if keep else np.zeros((0, 4, 4)), dtype=torch.float32)
     return results, keep, labels, TCO
+
+
+def parse_random_model(name: str) -> tuple[str, tuple[int, int] | None]:
+    """(backbone_str, render_size or None) of a ``"random[:<backbone_str>[@<H>x<W>]]"`` model name.
+
+    Raises:
+        ValueError: a malformed ``@HxW`` suffix.
+    """
+    spec = name.split(":", 1)[1] if ":" in name else "vanilla_resnet34"
+    if "@" not in spec:
+        return spec, None
+    backbone, size = spec.rsplit("@", 1)
+    try:
+        h, w = (int(v) for v in size.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"model {name!r}: the crop size after '@' must be <H>x<W>, e.g. 120x160") from None
+    return backbone or "vanilla_resnet34", (h, w)

@@ -35,6 +35,7 @@ class InputLayout:
         render_depth: add the rendered depth (1 channel) to each view.
         input_depth: add the observed depth as channel 3 of the observation.
         depth_normalization: one of :data:`DEPTH_NORMALIZATIONS`.
+        crop_hw: (H, W) of the crops and renders (official 240 x 320; the run's ``render_size``).
     """
 
     n_views: int = 1
@@ -42,6 +43,7 @@ class InputLayout:
     render_depth: bool = False
     input_depth: bool = False
     depth_normalization: str = "tCR_scale"
+    crop_hw: tuple[int, int] = CROP_HW
 
     def __post_init__(self):
         if self.n_views not in (1, 4):
@@ -88,9 +90,9 @@ class NetworkInputs:
     """One render-and-compare batch.
 
     Attributes:
-        x: [B, C, 240, 320] network input = cat(images_crop, renders), in the dtype / memory format asked.
-        images_crop: [B, 3 or 4, 240, 320] float32 observation crop (depth normalised when present).
-        renders: [B, V × (3 | 6 | 7), 240, 320] the render channels of ``x`` (a view of it).
+        x: [B, C, h, w] network input (h, w = ``layout.crop_hw``, official 240 x 320) = cat(images_crop, renders), in the dtype / memory format asked.
+        images_crop: [B, 3 or 4, h, w] float32 observation crop (depth normalised when present).
+        renders: [B, V × (3 | 6 | 7), h, w] the render channels of ``x`` (a view of it).
         TCO: [B, 4, 4] normalised input poses; tCR: [B, 3] anchors.
         K_crop: [B, 3, 3] crop intrinsics of view 0 (the pose update uses them).
         KV_crop: [B, V, 3, 3]; TCV_O: [B, V, 4, 4]; boxes_rend, boxes_crop: [B, 4].
@@ -110,8 +112,7 @@ class NetworkInputs:
 
 def build_network_inputs(images: torch.Tensor, K: torch.Tensor, TCO: torch.Tensor, labels: Sequence[str],
                          mesh_db: MeshDatabase, renderer, layout: InputLayout,
-                         image_ids: torch.Tensor | None = None, crop_hw: tuple[int, int] = CROP_HW,
-                         x_dtype: torch.dtype = torch.float32, channels_last: bool = False) -> NetworkInputs:
+                         image_ids: torch.Tensor | None = None, x_dtype: torch.dtype = torch.float32, channels_last: bool = False) -> NetworkInputs:
     """Assemble the input of a coarse or refiner network for B pose hypotheses.
 
     Args:
@@ -123,6 +124,7 @@ def build_network_inputs(images: torch.Tensor, K: torch.Tensor, TCO: torch.Tenso
         renderer: a :class:`megapose_core.rendering.Renderer` over the same meshes.
         layout: :class:`InputLayout` of the network.
         image_ids: [B] index into ``images`` (default: one image, or image b for hypothesis b).
+        The crops and renders are ``layout.crop_hw`` (h, w).
         x_dtype, channels_last: dtype and memory format of ``x`` (the network's, e.g. bfloat16 NHWC on
             CPU), so that the parts are written into it once, converting on the way, with no cast later.
 
@@ -135,6 +137,7 @@ def build_network_inputs(images: torch.Tensor, K: torch.Tensor, TCO: torch.Tenso
     if layout.input_depth and images.shape[1] != 4:
         raise ValueError("this network needs depth: images must be [N, 4, H, W] (RGB + depth in metres)")
     image_hw = tuple(images.shape[-2:])
+    crop_hw = tuple(layout.crop_hw)
     TCO = normalize_T(TCO)
     tCR = TCO[:, :3, 3].clone()
     geo = crop_geometry(K, TCO, mesh_db.sample_points(labels, 2000), image_hw, tCR=tCR, crop_hw=crop_hw)

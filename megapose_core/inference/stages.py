@@ -30,7 +30,8 @@ def layout_of(model) -> InputLayout:
     if n_views not in (1, 4) or cfg.remove_TCO_rendering and n_views != 1:
         raise ValueError(f"unsupported view set: {n_views} views, remove_TCO_rendering={cfg.remove_TCO_rendering}")
     return InputLayout(n_views=n_views, render_normals=cfg.render_normals, render_depth=cfg.render_depth,
-                       input_depth=cfg.input_depth, depth_normalization=cfg.depth_normalization_type)
+                       input_depth=cfg.input_depth, depth_normalization=cfg.depth_normalization_type,
+                       crop_hw=tuple(cfg.render_size))
 
 
 @dataclasses.dataclass
@@ -124,7 +125,8 @@ def shares_view0_input(scorer_layout: InputLayout, refiner_layout: InputLayout) 
     which is exactly the coarse input of that pose (crop, then RGB [+ normals] [+ depth] of one view),
     provided both networks see the same observation and view channels.
     """
-    return (scorer_layout.n_views == 1 and scorer_layout.input_depth == refiner_layout.input_depth
+    return (scorer_layout.n_views == 1 and scorer_layout.crop_hw == refiner_layout.crop_hw
+            and scorer_layout.input_depth == refiner_layout.input_depth
             and scorer_layout.render_normals == refiner_layout.render_normals
             and scorer_layout.render_depth == refiner_layout.render_depth
             and (not scorer_layout.render_depth and not scorer_layout.input_depth

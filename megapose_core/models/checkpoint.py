@@ -24,6 +24,7 @@ import torch
 import yaml
 
 from .config import (
+    RENDER_SIZE,
     PoseModelConfig,
     config_from_dict,
     load_config_yaml,
@@ -262,6 +263,7 @@ def _config_yaml_dict(config: PoseModelConfig) -> Dict[str, Any]:
             out[key] = plain
     fields = config.to_dict()
     pinned = fields.pop("n_input_channels")
+    render_size = fields.pop("render_size")
     fields.pop("is_coarse_compat")
     run_id = fields.pop("run_id")
     out.update(fields)
@@ -269,6 +271,9 @@ def _config_yaml_dict(config: PoseModelConfig) -> Dict[str, Any]:
         out["run_id"] = run_id
     if pinned != config.formula_input_channels:
         out["n_input_channels"] = pinned  # not an official key; only this package writes it
+    out.pop("render_size", None)
+    if tuple(render_size) != RENDER_SIZE:
+        out["render_size"] = render_size  # not an official key either: official runs are 240 x 320
     # Without this key the official loader forces depth_normalization_type="tCR_scale".
     out.setdefault("depth_augmentation", False)
     return out

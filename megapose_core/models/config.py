@@ -17,7 +17,7 @@ import base64
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Mapping, Optional, Tuple, Union
+from typing import Any, Dict, Mapping, Optional, Sequence, Tuple, Union
 
 import yaml
 
@@ -27,6 +27,7 @@ __all__ = [
     "PoseModelConfig",
     "RENDER_SIZE",
     "POSE_DIM",
+    "check_render_size",
     "check_update_config",
     "config_from_dict",
     "config_for_channels",
@@ -36,6 +37,7 @@ __all__ = [
 ]
 
 RENDER_SIZE: Tuple[int, int] = (240, 320)  # (H, W) of crops and renders; hard-coded officially
+MIN_RENDER_SIZE: Tuple[int, int] = (48, 64)  # smallest crop a run of this package may ask for
 POSE_DIM = 9  # refiner output: 6D rotation first, then (vx, vy, vz)
 
 _PY = "tag:yaml.org,2002:python/"
@@ -313,6 +315,7 @@ class PoseModelConfig:
     renderer: str = "panda3d"
     is_coarse_compat: bool = False
     n_input_channels: Optional[int] = None
+    render_size: Tuple[int, int] = RENDER_SIZE
     run_id: Optional[str] = None
     raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False, hash=False)
 
@@ -328,6 +331,7 @@ class PoseModelConfig:
             object.__setattr__(self, "n_input_channels", self.formula_input_channels)
         elif self.n_input_channels < 1:
             raise ConfigError(f"n_input_channels must be >= 1, got {self.n_input_channels}")
+        object.__setattr__(self, "render_size", check_render_size(self.render_size))
 
     @property
     def kind(self) -> str:
@@ -352,16 +356,13 @@ class PoseModelConfig:
         return 4 if self.input_depth else 3
 
     @property
-    def render_size(self) -> Tuple[int, int]:
-        return RENDER_SIZE
-
-    @property
     def requires_depth(self) -> bool:
         return bool(self.input_depth or self.render_depth)
 
     def to_dict(self) -> Dict[str, Any]:
         """Plain dict of the network fields (no ``raw``), YAML-safe."""
         out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "raw"}
+        out["render_size"] = list(self.render_size)
         return out
 
 
@@ -407,6 +408,22 @@ def config_from_dict(
     if run_id is None:
         run_id = updated.get("run_id") if isinstance(updated.get("run_id"), str) else None
     return PoseModelConfig(**kwargs, run_id=run_id, raw=updated)
+
+
+def check_render_size(value: Any) -> Tuple[int, int]:
+    """``render_size`` (H, W) of a run: crops and renders at this size (official: always 240 x 320).
+
+    This package's own runs may use a smaller crop of the same 4:3 shape (e.g. 120 x 160, a quarter of
+    the pixels), written into their config.yaml so that inference crops and renders at the same size;
+    the official crop maths do not depend on it (the boxes follow the input image, K_crop scales).
+    """
+    if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) or len(value) != 2:
+        raise ConfigError(f"render_size must be [H, W], got {value!r}")
+    h, w = (_as_int(v, "render_size") for v in value)
+    if 3 * w != 4 * h or h < MIN_RENDER_SIZE[0]:
+        raise ConfigError(f"render_size must be [H, W] with W = 4/3 H and H >= {MIN_RENDER_SIZE[0]} "
+                          f"(official [240, 320]), got {value!r}")
+    return h, w
 
 
 def _as_int(value: Any, name: str) -> int:

@@ -10,6 +10,10 @@ import torch
 from .checkpoint import load_pose_model
 
 EMBEDDED_NAME = "default"
+# The embedded model's architecture and input: WideResNet18 at a quarter width on 120 x 160 crops
+# (a quarter of the official 240 x 320 pixels), small enough to train and run on a CPU.
+EMBEDDED_BACKBONE = "resnet18_width=0.25"
+EMBEDDED_RENDER_SIZE = (120, 160)
 GEOMETRIC_NAME = "geometric"   # the training-free RGB-D model (megapose_core.inference.geometric)
 
 

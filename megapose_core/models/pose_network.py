@@ -293,8 +293,11 @@ def random_pose_model(
     n_input_channels: Optional[int] = None,
     backbone_str: str = "vanilla_resnet34",
     seed: int = 0,
+    render_size: Optional[Sequence[int]] = None,
 ) -> PoseNetwork:
     """Smoke-mode network with random (seeded) weights, in eval mode; no trained weights needed.
+
+    ``render_size`` (H, W): crop size of the network (default: the official 240 x 320).
 
     ``kind``: ``"coarse"`` (default 9 channels, output [B, 1]) or ``"refiner"`` (default 27
     channels; 32 gives the RGB-D layout; output [B, 9]). BatchNorm running statistics are left at
@@ -304,6 +307,8 @@ def random_pose_model(
     """
     config = config_for_channels(kind, n_input_channels, backbone_str)
     config = dataclasses.replace(config, run_id=f"random-{kind}-{config.n_input_channels}ch-seed{seed}")
+    if render_size is not None:
+        config = dataclasses.replace(config, render_size=tuple(render_size))
     generator_state = torch.random.get_rng_state()
     try:
         torch.manual_seed(seed)

@@ -62,19 +62,24 @@ def _refuse_evaluation_data(path: Path) -> None:
                 "are never used for training); use the synthetic generator's scenes")
 
 
-def discover(path: str | Path) -> Tuple[Path, List[Path]]:
-    """(models folder, complete scene folders) of a dataset folder or of one of its split folders."""
+def discover(path: str | Path, held_out: bool = False) -> Tuple[Path, List[Path]]:
+    """(models folder, complete scene folders) of a dataset folder or of one of its split folders.
+
+    ``held_out``: the held-out splits instead (``holdout*``, for validation curves; never trained on).
+    """
     path = Path(path)
     _refuse_evaluation_data(path)
     if not path.is_dir():
         raise BopTrainingDataError(f"training data folder not found: {path}")
+    prefixes = ("holdout",) if held_out else ("train",)
     if (path / "models").is_dir():
         # A dataset folder: its training splits only (train_synt, train_pbr, ...), never held-out / test scenes.
         models = path / "models"
-        splits = [d for d in sorted(path.iterdir()) if d.is_dir() and d.name.lower().startswith("train")]
+        splits = [d for d in sorted(path.iterdir()) if d.is_dir() and d.name.lower().startswith(prefixes)]
     elif (path.parent / "models").is_dir():
-        if path.name.lower().startswith(HELD_OUT_PREFIXES):
-            raise BopTrainingDataError(f"refusing to train on {path}: a held-out / test split")
+        if path.name.lower().startswith(HELD_OUT_PREFIXES) != held_out:
+            raise BopTrainingDataError(f"refusing to train on {path}: a held-out / test split" if not held_out
+                                       else f"{path} is not a held-out split")
         models, splits = path.parent / "models", [path]
     else:
         raise BopTrainingDataError(f"no models/ folder in {path} or {path.parent}")
@@ -185,6 +190,96 @@ def resize_observation(rgb: np.ndarray, depth: Optional[np.ndarray], mask: Optio
     return rgb, depth, mask, K, box
 
 
+OBJECT_REGION_SCALE = 2.0   # the object region spans this many crop boxes of the GT pose
+
+
+def object_region_box(K: np.ndarray, TCO: np.ndarray, box_obj: np.ndarray, region_hw: Tuple[int, int],
+                      scale: float = OBJECT_REGION_SCALE) -> np.ndarray:
+    """(x1, y1, x2, y2) image region around an object: ``scale`` × the official crop box of its GT pose.
+
+    The crop box rule is the official one (centred on the projected object origin, margin 1.4, the aspect
+    of ``region_hw``), so every render-and-compare crop of a pose near the GT lies inside the region.
+
+    Args:
+        K: [3, 3]; TCO: [4, 4] metres; box_obj: (x1, y1, x2, y2) of the whole projected object.
+    """
+    from ..geometry.crops import CROP_MARGIN
+    t = TCO[:3, 3].astype(np.float64)
+    z = max(float(t[2]), 1e-3)
+    uc, vc = K[0, 0] * t[0] / z + K[0, 2], K[1, 1] * t[1] / z + K[1, 2]
+    r = region_hw[1] / region_hw[0]
+    xdist = max(abs(box_obj[0] - uc), abs(box_obj[2] - uc), 1.0)
+    ydist = max(abs(box_obj[1] - vc), abs(box_obj[3] - vc), 1.0)
+    half_w = scale * CROP_MARGIN * max(xdist, ydist * r)
+    half_h = half_w / r
+    return np.array([uc - half_w, vc - half_h, uc + half_w, vc + half_h], np.float64)
+
+
+def cut_region(rgb: np.ndarray, depth: Optional[np.ndarray], mask: Optional[np.ndarray], K: np.ndarray,
+               box: np.ndarray, region: np.ndarray, hw: Tuple[int, int]):
+    """Resample the ``region`` (x1, y1, x2, y2) of an observation to ``hw`` (H, W); K and box follow.
+
+    Pixels outside the image are 0 (as roi_align reads them). Pixel-area convention as in
+    :func:`resize_observation`: u' + 0.5 = s (u − x1 + 0.5)... with s = W / (x2 − x1). A region much
+    larger than ``hw`` is first reduced with area averaging (no aliasing), then warped.
+
+    Args:
+        rgb: [H, W, 3] uint8 or float32; depth: [H, W] float32 or None; mask: [H, W] bool or None.
+
+    Returns:
+        (rgb [h, w, 3], depth [h, w] or None, mask [h, w] or None, K [3, 3], box [4]).
+    """
+    th, tw = hw
+    x1, y1, x2, y2 = (float(v) for v in region)
+    sx, sy = tw / (x2 - x1), th / (y2 - y1)
+    src, src_depth, src_mask, f = rgb, depth, mask, 1.0
+    if min(sx, sy) < 0.5:   # area-average first: a bilinear warp would alias
+        k = int(1.0 / min(sx, sy))
+        H, W = rgb.shape[:2]
+        sw, sh = max(1, W // k), max(1, H // k)
+        f = sw / W      # the small image's u_s + 0.5 = f (u + 0.5) (x and y scales agree to < 1/W)
+        src = cv2.resize(rgb, (sw, sh), interpolation=cv2.INTER_AREA)
+        if depth is not None:
+            src_depth = cv2.resize(depth, (sw, sh), interpolation=cv2.INTER_NEAREST)
+        if mask is not None:
+            src_mask = cv2.resize(mask.astype(np.uint8), (sw, sh), interpolation=cv2.INTER_NEAREST) > 0
+    # u' + 0.5 = s (u + 0.5 − x1) and u_s + 0.5 = f (u + 0.5)  →  u' = (s / f)(u_s + 0.5) − s x1 − 0.5
+    M = np.array([[sx / f, 0, sx / f * 0.5 - sx * x1 - 0.5],
+                  [0, sy / f, sy / f * 0.5 - sy * y1 - 0.5]], dtype=np.float64)
+    out_rgb = cv2.warpAffine(src, M, (tw, th), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                             borderValue=0)
+    out_depth = None if src_depth is None else cv2.warpAffine(src_depth, M, (tw, th), flags=cv2.INTER_NEAREST)
+    out_mask = None if src_mask is None else cv2.warpAffine(src_mask.astype(np.uint8), M, (tw, th),
+                                                            flags=cv2.INTER_NEAREST) > 0
+    K = K.astype(np.float32).copy()
+    K[0, 0] *= sx
+    K[1, 1] *= sy
+    K[0, 2] = (K[0, 2] + 0.5 - x1) * sx - 0.5
+    K[1, 2] = (K[1, 2] + 0.5 - y1) * sy - 0.5
+    box = np.array([(box[0] - x1) * sx, (box[1] - y1) * sy, (box[2] - x1) * sx, (box[3] - y1) * sy], np.float32)
+    return out_rgb, out_depth, out_mask, K, box
+
+
+class _RegionCache:
+    """Decoded object regions (before augmentation) kept in memory, up to ``max_bytes``; oldest out first."""
+
+    def __init__(self, max_bytes: int):
+        self.max_bytes, self.bytes, self.items = int(max_bytes), 0, {}
+
+    def get(self, key):
+        return self.items.get(key)
+
+    def put(self, key, value: tuple) -> None:
+        size = sum(v.nbytes for v in value if isinstance(v, np.ndarray))
+        if self.max_bytes <= 0 or size > self.max_bytes:
+            return
+        while self.bytes + size > self.max_bytes and self.items:
+            old = self.items.pop(next(iter(self.items)))
+            self.bytes -= sum(v.nbytes for v in old if isinstance(v, np.ndarray))
+        self.items[key] = value
+        self.bytes += size
+
+
 class BopTrainingData:
     """Index of the valid instances of BOP training scenes, and sample loading.
 
@@ -195,23 +290,36 @@ class BopTrainingData:
         augmentation: :class:`AugmentationConfig` of the observed image (None: no augmentation).
         resize: (H, W) every image is brought to (official ``input_resize``); None keeps the native
             size (batches then need one size: the first sample's size is used for the others).
+        object_region: (H, W): a sample is not the whole image but the region around its object
+            (:func:`object_region_box`, ``region_scale`` crop boxes of the GT pose) resampled to this size,
+            K following; render-and-compare crops near the GT then read the same pixels (outside the
+            region: 0) for a fraction of the cost. None: whole images.
+        cache_mb: decoded object regions kept in memory (each worker its own), so that an image is
+            decoded once; augmentation still runs on every draw.
+        held_out: read the held-out splits (validation of a run), see :func:`discover`.
     """
 
     def __init__(self, paths: Sequence[str | Path], min_visib_fract: float = 0.1, min_px_visib: int = 64,
                  load_depth: bool = False, augmentation: Optional[AugmentationConfig] = AugmentationConfig(),
-                 resize: Optional[Tuple[int, int]] = None):
+                 resize: Optional[Tuple[int, int]] = None, object_region: Optional[Tuple[int, int]] = None,
+                 region_scale: float = OBJECT_REGION_SCALE, cache_mb: float = 0.0, held_out: bool = False):
         if isinstance(paths, (str, Path)):
             paths = [paths]
         self.load_depth = load_depth
         self.augment = ObservationAugmentation(augmentation) if augmentation is not None else None
         self.resize = tuple(resize) if resize is not None else None
+        self.object_region = tuple(int(v) for v in object_region) if object_region is not None else None
+        if self.object_region is not None and (len(self.object_region) != 2 or min(self.object_region) < 8):
+            raise BopTrainingDataError(f"object_region must be (H, W) >= 8 px, got {object_region!r}")
+        self.region_scale = float(region_scale)
+        self._regions = _RegionCache(cache_mb * 2 ** 20)
         self.images: List[Tuple[Path, int, np.ndarray, List[int], str]] = []   # scene, im, K, valid ids, prefix
         self._gt: dict = {}
         self.models_dirs: List[Path] = []
         self.models_info: dict = {}   # label -> models_info entry
         self.mesh_paths: dict = {}    # label -> ply path
         for path in paths:
-            models, scenes = discover(path)
+            models, scenes = discover(path, held_out=held_out)
             prefix = f"t{zlib.crc32(str(models.resolve()).encode()) & 0xFFFFFF:06x}_"
             self.models_dirs.append(models)
             info = _read_json(models / "models_info.json") if (models / "models_info.json").is_file() else {}
@@ -268,21 +376,42 @@ class BopTrainingData:
         scene, im_id, K, valid, prefix = self.images[index]
         insts, infos, depth_scale = self._gt[(str(scene), im_id)]
         gt_id = valid[int(rng.integers(len(valid)))] if instance is None else instance
-        g, gi = insts[gt_id], infos[gt_id]
+        g = insts[gt_id]
+        TCO = np.eye(4, dtype=np.float32)
+        TCO[:3, :3] = np.asarray(g["cam_R_m2c"], np.float32).reshape(3, 3)
+        TCO[:3, 3] = np.asarray(g["cam_t_m2c"], np.float32) / 1000.0
+        cached = self._regions.get((index, gt_id))
+        if cached is None:
+            cached = self._read(index, gt_id, TCO)
+            if self.object_region is not None:
+                self._regions.put((index, gt_id), cached)
+        rgb, depth, mask, K, box = cached
+        if self.augment is not None:
+            rgb, depth = self.augment(rgb, depth, mask, box, rng)
+        else:
+            rgb = rgb.astype(np.float32) / 255.0 if rgb.dtype == np.uint8 else rgb
+        label = f"{prefix}obj_{int(g['obj_id']):06d}"
+        return TrainingSample(rgb=np.ascontiguousarray(rgb), depth=depth, K=K.astype(np.float32), TCO=TCO,
+                              label=label, box=box, key=(str(scene), im_id, gt_id))
+
+    def _read(self, index: int, gt_id: int, TCO: np.ndarray):
+        """(rgb uint8, depth, mask, K, box) of instance ``gt_id`` of image ``index``, before augmentation."""
+        scene, im_id, K, valid, prefix = self.images[index]
+        insts, infos, depth_scale = self._gt[(str(scene), im_id)]
+        gi = infos[gt_id]
         rgb_path = _find_image(scene / "rgb", im_id, (".png", ".jpg", ".jpeg"))
         if rgb_path is None:
             raise BopTrainingDataError(f"no rgb image {im_id} in {scene / 'rgb'}")
         bgr = cv2.imread(str(rgb_path), cv2.IMREAD_COLOR)
-        rgb = bgr[:, :, ::-1].astype(np.float32) / 255.0
+        if bgr is None:
+            raise BopTrainingDataError(f"cannot read {rgb_path}")
+        rgb = np.ascontiguousarray(bgr[:, :, ::-1])
         depth = None
         if self.load_depth:
             dpath = _find_image(scene / "depth", im_id, (".png", ".tif"))
             if dpath is None:
                 raise BopTrainingDataError(f"no depth image {im_id} in {scene / 'depth'} (RGB-D training)")
             depth = cv2.imread(str(dpath), cv2.IMREAD_ANYDEPTH).astype(np.float32) * (depth_scale / 1000.0)
-        TCO = np.eye(4, dtype=np.float32)
-        TCO[:3, :3] = np.asarray(g["cam_R_m2c"], np.float32).reshape(3, 3)
-        TCO[:3, 3] = np.asarray(g["cam_t_m2c"], np.float32) / 1000.0
         x, y, w, h = gi.get("bbox_visib", gi.get("bbox_obj", [0, 0, rgb.shape[1], rgb.shape[0]]))
         box = np.array([x, y, x + w, y + h], np.float32)
         mask = None
@@ -294,11 +423,12 @@ class BopTrainingData:
                     mask |= m > 0
         if self.resize is not None:
             rgb, depth, mask, K, box = resize_observation(rgb, depth, mask, K, box, self.resize)
-        if self.augment is not None:
-            rgb, depth = self.augment(rgb, depth, mask, box, rng)
-        label = f"{prefix}obj_{int(g['obj_id']):06d}"
-        return TrainingSample(rgb=np.ascontiguousarray(rgb), depth=depth, K=K.astype(np.float32), TCO=TCO,
-                              label=label, box=box, key=(str(scene), im_id, gt_id))
+        if self.object_region is not None:
+            xo, yo, wo, ho = gi.get("bbox_obj", [x, y, w, h])
+            region = object_region_box(K, TCO, np.array([xo, yo, xo + wo, yo + ho], np.float64), self.object_region,
+                                       self.region_scale)
+            rgb, depth, mask, K, box = cut_region(rgb, depth, mask, K, box, region, self.object_region)
+        return rgb, depth, mask, K, box
 
 
 def collate(samples: Sequence[TrainingSample]) -> TrainingBatch:

@@ -36,7 +36,7 @@ import torch
 
 from ..inference.network_inputs import InputLayout, build_network_inputs
 from ..inference.stages import layout_of
-from ..models import config_from_dict, create_pose_model
+from ..models import RENDER_SIZE, config_from_dict, create_pose_model
 from .bop_samples import BopTrainingData, TrainingBatch, batch_iterator
 from .distributed import (train_and_report, DistContext, LoopOptions, StepContext, TrainingResult, add_common_arguments,
                           init_distributed, loop_options_from_args, process_renderer,
@@ -55,12 +55,14 @@ class CoarseRecipe:
     def __init__(self, backbone: str = DEFAULT_BACKBONE, n_hypotheses: int = N_COARSE_HYPOTHESES,
                  p_force_positive: float = P_FORCE_POSITIVE, placement: str = "object",
                  euler_deg_std: Sequence[float] = DEFAULT_EULER_DEG_STD, trans_std: Sequence[float] = DEFAULT_TRANS_STD,
-                 random_ambient_light: bool = True, temperature: float = 1.0):
+                 random_ambient_light: bool = True, temperature: float = 1.0,
+                 render_size: Sequence[int] = RENDER_SIZE):
         if placement not in PLACEMENTS:
             raise ValueError(f"placement must be one of {PLACEMENTS}, got {placement!r}")
         self.backbone, self.n_hypotheses, self.p_force_positive = backbone, n_hypotheses, p_force_positive
         self.placement, self.euler_deg_std, self.trans_std = placement, tuple(euler_deg_std), tuple(trans_std)
         self.random_ambient_light, self.temperature = random_ambient_light, temperature
+        self.render_size = tuple(int(v) for v in render_size)
 
 
 def coarse_config_dict(recipe: CoarseRecipe, opts: LoopOptions, data_paths: Sequence[str], world_size: int = 1
@@ -84,7 +86,7 @@ def coarse_config_dict(recipe: CoarseRecipe, opts: LoopOptions, data_paths: Sequ
         "epoch_size": opts.epoch_size, "max_minutes": opts.max_minutes, "max_steps": opts.max_steps,
         "warmup_fraction": opts.warmup_fraction, "decay_fraction": opts.decay_fraction, "amp": opts.amp,
         "train_datasets": [{"ds_name": str(p)} for p in data_paths], "renderer": "megapose_core",
-        "hardware": {"n_gpus": world_size},
+        "hardware": {"n_gpus": world_size}, "render_size": list(recipe.render_size),
     }
 
 
@@ -134,6 +136,7 @@ def train_coarse(data: BopTrainingData, recipe: CoarseRecipe, opts: LoopOptions,
     ctx = ctx or DistContext()
     mesh_db = data.mesh_database()
     config = coarse_config_dict(recipe, opts, data_paths or [str(p) for p in data.models_dirs], ctx.world_size)
+    config["object_region"] = list(data.object_region) if data.object_region else None   # how samples were cut
     torch.manual_seed(opts.seed)
     model = create_pose_model(config_from_dict(config))
     layout = layout_of(model)
@@ -168,7 +171,11 @@ def run(args: argparse.Namespace) -> int:
         recipe = CoarseRecipe(backbone=args.backbone, n_hypotheses=args.n_hypotheses,
                               p_force_positive=args.p_force_positive, placement=args.placement,
                               euler_deg_std=args.euler_deg_std, trans_std=args.trans_std,
-                              random_ambient_light=not args.no_random_ambient)
+                              random_ambient_light=not args.no_random_ambient,
+                              render_size=args.render_size)
+        if args.placement == "principal_point" and not args.no_object_region:
+            raise ValueError("--placement principal_point moves the hypotheses away from the object: "
+                             "give --no-object-region (samples must then be whole images)")
         ctx = init_distributed(opts.device, opts.threads)
         data = _make_data(args, depth=False)
     except ValueError as exc:

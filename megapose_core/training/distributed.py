@@ -7,7 +7,7 @@ the gradients, NCCL on GPUs and gloo on CPU. Each rank draws its own random samp
 GPU iterates its own random stream, seed = rank) and the global batch is ``world_size × batch_size``.
 On CPU each rank gets ``cpu_count // local_world_size`` torch threads.
 
-Precision: bf16 autocast on CPU; on CUDA fp16 autocast with a GradScaler (official
+Precision ("auto"): bf16 autocast on CPUs with native bf16, float32 on others; on CUDA fp16 autocast with a GradScaler (official
 ``torch.cuda.amp``) or bf16. Losses are computed in float32.
 
 Run folder (rank 0 writes; M ``training/utils.py:write_logs``): ``config.yaml`` and
@@ -158,13 +158,15 @@ def process_renderer(mesh_db):
 
 # ------------------------------------------------------------------------------------ precision
 class Precision:
-    """Autocast and loss scaling for one device: "auto" = bf16 on CPU, fp16 + GradScaler on CUDA."""
+    """Autocast and loss scaling for one device: "auto" = fp16 + GradScaler on CUDA; on CPU bf16 where the
+    CPU runs it natively (AVX512-BF16 / AMX), else float32 (emulated bf16 is ~6x slower than fp32)."""
 
     def __init__(self, amp: str, device: torch.device):
         if amp not in ("auto", "bf16", "fp16", "off"):
             raise ValueError(f"amp must be auto, bf16, fp16 or off, got {amp!r}")
         if amp == "auto":
-            amp = "fp16" if device.type == "cuda" else "bf16"
+            from ..inference.runtime import cpu_has_fast_bf16
+            amp = "fp16" if device.type == "cuda" else ("bf16" if cpu_has_fast_bf16() else "off")
         if amp == "fp16" and device.type != "cuda":
             raise ValueError("fp16 autocast is for CUDA; use bf16 on CPU")
         self.mode = amp
@@ -216,6 +218,7 @@ class LoopOptions:
     clip_grad_norm: float = 1000.0
     max_minutes: Optional[float] = None
     max_steps: Optional[int] = None
+    session_minutes: Optional[float] = None   # stop this process after this long (the run resumes later)
     epoch_size: int = 1024
     warmup_fraction: float = OFFICIAL_WARMUP_FRACTION
     decay_fraction: float = OFFICIAL_DECAY_FRACTION
@@ -319,6 +322,7 @@ def train_loop(model: torch.nn.Module, config_dict: Mapping[str, Any], opts: Loo
     step, samples, epoch = start["step"], start["samples"], start["epoch"]
     elapsed0 = start["elapsed_s"]
     t0 = time.time()
+    session_s = opts.session_minutes * 60 if opts.session_minutes is not None else None
     last_save = time.time()
     sums: Dict[str, float] = {}
     counts: Dict[str, float] = {}
@@ -376,7 +380,8 @@ def train_loop(model: torch.nn.Module, config_dict: Mapping[str, Any], opts: Loo
             progress = progress_of(elapsed, step)
             since_save = time.time() - last_save
             stop_flag, save_flag, progress = broadcast_floats(
-                [float(progress >= 1.0), float(since_save >= opts.save_every_minutes * 60), progress], ctx)
+                [float(progress >= 1.0 or (session_s is not None and time.time() - t0 >= session_s)),
+                 float(since_save >= opts.save_every_minutes * 60), progress], ctx)
             if save_flag:
                 write()
                 last_save = time.time()
@@ -443,6 +448,11 @@ def add_common_arguments(p, *, batch_size: int, backbone: str, epoch_size: int) 
     g.add_argument("--workers", type=int, default=0,
                    help="data-loading processes per rank (0: in the loop); spawned, so a launching script "
                         "needs a __main__ guard (megapose-train has one)")
+    g.add_argument("--no-object-region", action="store_true",
+                   help="samples are whole images (default: the region of two GT crop boxes around the object, "
+                        "at twice the render size, cut once per image and instance and cached)")
+    g.add_argument("--cache-mb", type=float, default=2048,
+                   help="memory for decoded object regions, per data process (0: decode every draw)")
     g.add_argument("--no-augmentation", action="store_true", help="no RGB / background / cutout augmentation")
     g.add_argument("--cutout-p", type=float, default=0.25,
                    help="probability of random occluders over the target (not official; 0 = official recipe)")
@@ -452,10 +462,15 @@ def add_common_arguments(p, *, batch_size: int, backbone: str, epoch_size: int) 
     g.add_argument("--backbone", default=backbone,
                    help=f"backbone_str: vanilla_resnet34 (official), vanilla_resnet18, resnet18, resnet34, "
                         f"resnet34_width=W (default {backbone})")
+    g.add_argument("--render-size", type=int, nargs=2, metavar=("H", "W"), default=[240, 320],
+                   help="crop and render size of the network (official 240 320; 120 160: a quarter of the "
+                        "pixels, ~4x faster; recorded in config.yaml, inference uses it)")
     g.add_argument("--batch-size", type=int, default=batch_size, help="images per rank and step")
     g.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate (official 3e-4)")
     g.add_argument("--max-minutes", type=float, default=None, help="training time of the run (all sessions)")
     g.add_argument("--max-steps", type=int, default=None, help="optimisation steps of the run")
+    g.add_argument("--session-minutes", type=float, default=None,
+                   help="stop this process after M minutes (checkpoint written; the same command resumes)")
     g.add_argument("--epoch-size", type=int, default=epoch_size, help="samples per epoch (log.txt line + checkpoint)")
     g.add_argument("--warmup-fraction", type=float, default=OFFICIAL_WARMUP_FRACTION,
                    help="linear lr warm-up over this fraction of the run (official 50/700)")
@@ -464,7 +479,7 @@ def add_common_arguments(p, *, batch_size: int, backbone: str, epoch_size: int) 
     g.add_argument("--save-every-minutes", type=float, default=5.0, help="checkpoint period")
     g.add_argument("--log-every", type=int, default=10, help="log.csv row every N steps")
     g.add_argument("--amp", choices=("auto", "bf16", "fp16", "off"), default="auto",
-                   help="autocast: auto = bf16 on CPU, fp16 + GradScaler on CUDA")
+                   help="autocast: auto = fp16 + GradScaler on CUDA, bf16 on CPUs with native bf16, else off")
     g.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     g.add_argument("--threads", type=int, default=None, help="torch threads per rank (CPU)")
     g.add_argument("--checkpoint-dtype", choices=("float16", "float32"), default="float16",
@@ -475,7 +490,8 @@ def add_common_arguments(p, *, batch_size: int, backbone: str, epoch_size: int) 
 
 def loop_options_from_args(args) -> LoopOptions:
     return LoopOptions(run_dir=args.run_dir, batch_size=args.batch_size, lr=args.lr, max_minutes=args.max_minutes,
-                       max_steps=args.max_steps, epoch_size=args.epoch_size, warmup_fraction=args.warmup_fraction,
+                       max_steps=args.max_steps, session_minutes=args.session_minutes,
+                       epoch_size=args.epoch_size, warmup_fraction=args.warmup_fraction,
                        decay_fraction=args.decay_fraction, save_every_minutes=args.save_every_minutes,
                        log_every=args.log_every, amp=args.amp, seed=args.seed, checkpoint_dtype=args.checkpoint_dtype,
                        device=args.device, threads=args.threads, tensorboard=not args.no_tensorboard)

@@ -30,7 +30,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
-from typing import Any, Dict, Optional, Sequence
+from typing import Any, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -38,7 +38,7 @@ import torch
 from ..geometry.transforms import apply_refiner_output
 from ..inference.network_inputs import InputLayout, build_network_inputs
 from ..inference.stages import layout_of
-from ..models import config_from_dict, create_pose_model
+from ..models import RENDER_SIZE, config_from_dict, create_pose_model
 from .augmentation import AugmentationConfig
 from .bop_samples import BopTrainingData, SurfacePoints, TrainingBatch, batch_iterator, possible_gt
 from .distributed import (train_and_report, DistContext, LoopOptions, StepContext, TrainingResult, add_common_arguments,
@@ -66,6 +66,7 @@ class RefinerRecipe:
     random_ambient_light: bool = True
     pose_head_init: str = "identity"
     vxvy_scale: float = 1.0
+    render_size: Tuple[int, int] = RENDER_SIZE
 
     def n_iterations_at(self, progress: float) -> int:
         """Official ramp ``min(epoch // interval + 1, n_iterations)`` in run fractions."""
@@ -96,7 +97,7 @@ def refiner_config_dict(recipe: RefinerRecipe, opts: LoopOptions, data_paths: Se
         "warmup_fraction": opts.warmup_fraction, "decay_fraction": opts.decay_fraction,
         "amp": opts.amp, "pose_head_init": recipe.pose_head_init, "train_vxvy_output_scale": recipe.vxvy_scale,
         "train_datasets": [{"ds_name": str(p)} for p in data_paths], "renderer": "megapose_core",
-        "hardware": {"n_gpus": world_size},
+        "hardware": {"n_gpus": world_size}, "render_size": [int(v) for v in recipe.render_size],
     }
     if run_id is None:
         d.pop("run_id")
@@ -167,13 +168,21 @@ class RefinerStep:
         return out
 
 
+def object_region_of(render_size: Sequence[int]) -> Tuple[int, int]:
+    """(H, W) of the object region a sample is cut to for a network with ``render_size`` crops: twice the
+    crop size, as the region spans two crop boxes of the GT pose (the crops keep their resolution)."""
+    return 2 * int(render_size[0]), 2 * int(render_size[1])
+
+
 def _make_data(args, depth: bool) -> BopTrainingData:
     aug = AugmentationConfig.disabled() if args.no_augmentation else AugmentationConfig(cutout_p=args.cutout_p,
                                                                                         depth=depth)
     if args.no_augmentation and depth:
         aug = dataclasses.replace(aug, depth=False)
+    region = None if args.no_object_region else object_region_of(args.render_size)
     return BopTrainingData(args.data, min_visib_fract=args.min_visib_fract, load_depth=depth, augmentation=aug,
-                           resize=tuple(args.resize) if args.resize else None)
+                           resize=tuple(args.resize) if args.resize else None, object_region=region,
+                           cache_mb=args.cache_mb if region else 0)
 
 
 def train_refiner(data: BopTrainingData, recipe: RefinerRecipe, opts: LoopOptions, ctx: Optional[DistContext] = None,
@@ -182,6 +191,7 @@ def train_refiner(data: BopTrainingData, recipe: RefinerRecipe, opts: LoopOption
     ctx = ctx or DistContext()
     mesh_db = data.mesh_database()
     config = refiner_config_dict(recipe, opts, data_paths or [str(p) for p in data.models_dirs], ctx.world_size)
+    config["object_region"] = list(data.object_region) if data.object_region else None   # how samples were cut
     torch.manual_seed(opts.seed)
     model = create_pose_model(config_from_dict(config))
     if recipe.pose_head_init == "identity":
@@ -228,7 +238,8 @@ def run(args: argparse.Namespace) -> int:
                                add_iteration_fraction=args.add_iteration_fraction,
                                euler_deg_std=tuple(args.euler_deg_std), trans_std=tuple(args.trans_std),
                                n_points_loss=args.n_points_loss, random_ambient_light=not args.no_random_ambient,
-                               pose_head_init=args.pose_head_init, vxvy_scale=args.vxvy_scale)
+                               pose_head_init=args.pose_head_init, vxvy_scale=args.vxvy_scale,
+                               render_size=tuple(args.render_size))
         ctx = init_distributed(opts.device, opts.threads)
         data = _make_data(args, args.depth)
     except ValueError as exc:

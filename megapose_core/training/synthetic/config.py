@@ -13,6 +13,7 @@ from megapose_core.training.synthetic.catalog import SPLITS
 
 FORMAT_VERSION = 1
 CONFIG_FILE = "synt_config.json"
+PLACEMENTS = ("physics", "stable")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,6 +33,8 @@ class SyntheticConfig:
         holdout_fraction: share of catalogue keys held out.
         n_floors: textured floors in the pool.
         shadow_map_size: side of the light's shadow map in pixels.
+        placement: "physics" (objects dropped into a pile with pybullet) or "stable" (no physics engine:
+            stable poses of each hull, side by side; see :func:`.physics.place_stable`).
     """
 
     seed: int = 0
@@ -48,6 +51,7 @@ class SyntheticConfig:
     holdout_fraction: float = 0.1
     n_floors: int = 32
     shadow_map_size: int = 512
+    placement: str = "physics"
 
     def __post_init__(self):
         object.__setattr__(self, "resolution", tuple(int(x) for x in self.resolution))
@@ -62,6 +66,8 @@ class SyntheticConfig:
         if not 0 <= self.min_distractors <= self.max_distractors:
             raise ValueError(f"need 0 <= min_distractors <= max_distractors, got "
                              f"{self.min_distractors}, {self.max_distractors}")
+        if self.placement not in PLACEMENTS:
+            raise ValueError(f"placement must be one of {PLACEMENTS}, got {self.placement!r}")
         if self.rgb_format not in ("png", "jpg"):
             raise ValueError(f"rgb_format must be png or jpg, got {self.rgb_format!r}")
         if self.depth_scale <= 0 or self.n_floors < 1 or self.shadow_map_size < 16:
@@ -71,6 +77,8 @@ class SyntheticConfig:
         d = dataclasses.asdict(self)
         d["resolution"] = list(self.resolution)
         d["format_version"] = FORMAT_VERSION
+        if self.placement == "physics":
+            del d["placement"]   # datasets written before the option existed keep matching
         return d
 
 

@@ -1,4 +1,4 @@
-"""Scene generation: objects → physics drop → per-image camera → layers → composite → BOP files.
+"""Scene generation: objects → physics drop (or stable poses) → per-image camera → layers → composite → BOP files.
 
 One scene (``scene_rng(seed, scene_id)``): pick GT objects and distractors of the split, drop them on
 the floor with pybullet, pick a floor of the pool (random in-plane pose and colour gains), a point
@@ -117,7 +117,10 @@ class SyntheticGenerator:
         ids = rng.choice(np.asarray(self.object_ids), n_targets + n_distractors, replace=False)
         objects = [self.catalog.build(int(i)) for i in ids]
         radii = [float(np.linalg.norm(o.hull, axis=1).max()) for o in objects]
-        T_wo, _ = physics.drop_objects([o.collision for o in objects], radii, rng)
+        if cfg.placement == "physics":
+            T_wo, _ = physics.drop_objects([o.collision for o in objects], radii, rng)
+        else:
+            T_wo, _ = physics.place_stable([o.hull for o in objects], rng)
 
         xy = T_wo[:, :2, 3]
         center_xy = np.median(xy[:n_targets], axis=0)
@@ -235,8 +238,12 @@ class SyntheticGenerator:
 
 
 def generate_dataset(out_dir: Path | str, n_scenes: int, config: SyntheticConfig = SyntheticConfig(),
-                     first_scene: int = 0, progress: bool = True, renderer=None) -> dict:
+                     first_scene: int = 0, progress: bool = True, renderer=None,
+                     max_seconds: float | None = None) -> dict:
     """Generate scenes ``first_scene .. first_scene + n_scenes - 1`` (complete ones are skipped).
+
+    ``max_seconds``: start no new scene after this long (the scenes done are complete; a later call
+    with the same arguments goes on where this one stopped).
 
     Returns the throughput: ``{"scenes_generated", "scenes_skipped", "images_generated", "seconds",
     "setup_seconds", "scenes_per_s", "images_per_s", "resolution", "split", "seed", "out"}``; rates
@@ -251,6 +258,8 @@ def generate_dataset(out_dir: Path | str, n_scenes: int, config: SyntheticConfig
     bar = tqdm(range(first_scene, first_scene + n_scenes), unit="scene", disable=not progress,
                desc=f"synthetic {config.split}")
     for scene_id in bar:
+        if max_seconds is not None and time.perf_counter() - t0 >= max_seconds and done + skipped > 0:
+            break
         result = generator.generate_scene(scene_id)
         skipped += result["skipped"]
         done += not result["skipped"]

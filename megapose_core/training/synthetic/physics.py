@@ -1,4 +1,9 @@
-"""Physics drop with pybullet (DIRECT mode): objects fall on the z = 0 plane and settle into a pile.
+"""Where the objects of a scene rest: a physics drop with pybullet, or stable poses without physics.
+
+``drop_objects``: pybullet (DIRECT mode), objects fall on the z = 0 plane and settle into a pile.
+``place_stable``: no physics engine (machines without pybullet, e.g. a GPU machine for one training
+run): each object lies on the plane in one of the stable poses of its convex hull (trimesh), at a
+random yaw and a free spot of a disc, objects side by side (no pile, no contact).
 
 Collision shapes are the convex hulls of each object's points (``GEOM_MESH`` from vertices, which
 pybullet turns into a convex hull): concave objects therefore rest on their hull, never interpenetrate
@@ -99,3 +104,56 @@ def _hull_volume(points: np.ndarray) -> float:
     except Exception:  # flat point sets
         ext = np.ptp(np.asarray(points), axis=0)
         return float(np.prod(np.maximum(ext, 1e-3)))
+
+
+def place_stable(hulls: list[np.ndarray], rng: np.random.Generator, spawn_radius: float = 0.08,
+                 tries: int = 60) -> tuple[np.ndarray, dict]:
+    """Objects resting on the z = 0 plane in stable poses, side by side (no physics engine).
+
+    Each object's pose is drawn from the stable poses of its convex hull (``trimesh.poses.compute_stable_poses``
+    with its centre of mass, by their probabilities), turned by a random yaw; its footprint (the disc of
+    its hull's x-y extent) is put at a random free spot of a disc that grows when the objects do not fit.
+
+    Args:
+        hulls: per object [K, 3] convex-hull points (object frame, metres).
+        rng: the scene's random stream.
+
+    Returns:
+        ``T_world_object`` [N, 4, 4] float64 and stats ``{"disc_radius": ...}``.
+    """
+    import trimesh
+
+    n = len(hulls)
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    placed: list[tuple[np.ndarray, float]] = []
+    disc = spawn_radius + 0.015 * n
+    for i, points in enumerate(hulls):
+        hull = trimesh.convex.convex_hull(np.asarray(points, np.float64))
+        transforms, probs = trimesh.poses.compute_stable_poses(hull, n_samples=1)
+        if len(transforms):
+            p = np.asarray(probs, np.float64)
+            T = np.asarray(transforms[int(rng.choice(len(transforms), p=p / p.sum()))], np.float64)
+        else:   # flat or degenerate hulls: any orientation, resting on its lowest point
+            T = np.eye(4)
+        yaw = rng.uniform(0, 2 * np.pi)
+        Rz = np.eye(4)
+        Rz[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+        T = Rz @ T
+        moved = np.asarray(points, np.float64) @ T[:3, :3].T + T[:3, 3]
+        centre_xy = 0.5 * (moved[:, :2].min(0) + moved[:, :2].max(0))
+        footprint = float(np.linalg.norm(moved[:, :2] - centre_xy, axis=1).max())
+        while True:
+            for _ in range(tries):
+                r, a = disc * np.sqrt(rng.random()), rng.uniform(0, 2 * np.pi)
+                xy = np.array([r * np.cos(a), r * np.sin(a)])
+                if all(np.linalg.norm(xy - q) >= footprint + f for q, f in placed):
+                    break
+            else:
+                disc *= 1.25
+                continue
+            break
+        placed.append((xy, footprint))
+        T[:2, 3] += xy - centre_xy
+        T[2, 3] -= moved[:, 2].min()
+        poses[i] = T
+    return poses, {"disc_radius": disc}
