@@ -9,16 +9,23 @@
 # length of each run (its learning-rate schedule and iteration ramp follow it, over all sessions).
 # Stop rule: when the refiner has trained TOTAL_MINUTES and its held-out rotation error after 5
 # iterations is not below 80 % of the starting perturbation, the run has not left its plateau.
+# CPU recipe: the refiner trains 1 render-and-compare iteration per sample (REFINER_ITERATIONS), 2.7x
+# the samples of the official 3 on these cores; the GPU script keeps the official 3 and their ramp.
+# Its x-y outputs train at 20x scale (VXVY_SCALE; crop-pixel shifts of ~5-10 px are then reachable from
+# the identity head's small weights; the scale is folded into the saved weights, which stay official).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 DATA="${1:?usage: train_cpu.sh DATASET RUNS [TOTAL_MINUTES] [CHUNK_MINUTES]}"
 RUNS="${2:?usage: train_cpu.sh DATASET RUNS [TOTAL_MINUTES] [CHUNK_MINUTES]}"
 TOTAL="${3:-180}"
 CHUNK="${4:-15}"
+REFINER_ITERATIONS="${REFINER_ITERATIONS:-1}"
+REFINER_TOTAL="${REFINER_TOTAL:-$TOTAL}"   # the refiner's own length (minutes), when it differs
+VXVY_SCALE="${VXVY_SCALE:-20}"             # training-time scale of the x-y outputs (folded into checkpoints)
 if [ -z "${MEGAPOSE_NO_ENV:-}" ]; then source "$ROOT/scripts/env.sh"; fi
 PY="${PYTHON:-python}"
 mkdir -p "$RUNS"
-COMMON=(--data "$DATA" --backbone resnet18_width=0.25 --render-size 120 160 --max-minutes "$TOTAL"
+COMMON=(--data "$DATA" --backbone resnet18_width=0.25 --render-size 120 160
         --session-minutes "$CHUNK" --threads 1 --save-every-minutes 5 --no-tensorboard)
 
 elapsed_min() {  # minutes trained by a run so far (0 before its first checkpoint)
@@ -31,12 +38,14 @@ EOF
 
 while :; do
   r=$(elapsed_min "$RUNS/refiner"); c=$(elapsed_min "$RUNS/coarse")
-  echo "[train_cpu] $(date -u +%H:%M:%S) refiner ${r} min, coarse ${c} min of ${TOTAL}" >&2
-  if awk -v r="$r" -v c="$c" -v t="$TOTAL" 'BEGIN { exit !(r >= t - 0.05 && c >= t - 0.05) }'; then break; fi
+  echo "[train_cpu] $(date -u +%H:%M:%S) refiner ${r} of ${REFINER_TOTAL} min, coarse ${c} of ${TOTAL} min" >&2
+  if awk -v r="$r" -v c="$c" -v t="$TOTAL" -v rt="$REFINER_TOTAL" \
+      'BEGIN { exit !(r >= rt - 0.05 && c >= t - 0.05) }'; then break; fi
   "$PY" -m megapose_core.cli.train refiner "${COMMON[@]}" --run-dir "$RUNS/refiner" --batch-size 16 \
+      --max-minutes "$REFINER_TOTAL" --n-iterations "$REFINER_ITERATIONS" --vxvy-scale "$VXVY_SCALE" \
       >> "$RUNS/refiner.log" 2>&1 &
   rp=$!
-  "$PY" -m megapose_core.cli.train coarse "${COMMON[@]}" --run-dir "$RUNS/coarse" --batch-size 4 \
+  "$PY" -m megapose_core.cli.train coarse "${COMMON[@]}" --run-dir "$RUNS/coarse" --batch-size 4 --max-minutes "$TOTAL" \
       >> "$RUNS/coarse.log" 2>&1 &
   cp=$!
   wait $rp $cp

@@ -173,6 +173,23 @@ def evaluate(lmo: Path, images: list[int], refiner: Path, coarse: Path, device: 
     return json.loads([line for line in log.read_text().splitlines() if line.startswith("{")][-1])
 
 
+def evaluate_runs(lmo: Path, refiner: Path, coarse: Path, device: str, work: Path, n_images: int | None = None,
+                  so3_grid_size: int = 72, n_refiner_iterations: int | None = None, timeout_s: float = 3600) -> dict:
+    """AR of a (refiner, coarse) pair and of the no-network baseline on the same LM-O images (GT boxes)."""
+    images = lmo_images(lmo)[:n_images] if n_images else lmo_images(lmo)
+    (work / "logs").mkdir(parents=True, exist_ok=True)
+    t = time.time()
+    scores = evaluate(lmo, images, refiner, coarse, device, so3_grid_size, n_refiner_iterations, work / "eval",
+                      work / "logs" / "eval.log", timeout_s)
+    base = baseline_ar(lmo, images)
+    return dict(ar=scores["ar"], ar_mssd=scores["ar_mssd"], ar_mspd=scores["ar_mspd"], n_targets=scores["n_targets"],
+                baseline_ar=base["ar"], baseline_ar_mssd=base["ar_mssd"], baseline_ar_mspd=base["ar_mspd"],
+                baseline_n_targets=base["n_targets"], eval_images=len(images),
+                eval_s_per_image=scores.get("s_per_image"), so3_grid_size=so3_grid_size,
+                eval_refiner_iterations=n_refiner_iterations, eval_s=round(time.time() - t, 1),
+                beats_baseline_2x=bool(scores["ar"] >= 2 * base["ar"] and base["ar"] > 0))
+
+
 def lmo_images(lmo: Path) -> list[int]:
     rgb = lmo / "test" / f"{LMO_SCENE:06d}" / "rgb"
     targets = json.loads((lmo / "test_targets_bop19.json").read_text())
@@ -245,21 +262,12 @@ def run(args: argparse.Namespace) -> dict:
           f"({result['refiner_samples_per_s']}/s), coarse {result['coarse_samples_seen']}", file=sys.stderr, flush=True)
 
     # 3. evaluation on LM-O (GT boxes) and the no-network baseline on the same targets
-    t = time.time()
-    images = lmo_images(lmo)
-    n_images = args.eval_images or (len(images) if gpu else 1)   # a CPU evaluates ~10 s per image
-    images = images[:n_images]
+    n_images = args.eval_images or (None if gpu else 1)   # a CPU evaluates ~3-10 s per image
     iterations = args.n_refiner_iterations or (None if gpu else 1)
     left = budget_s - (time.time() - t_start)
-    scores = evaluate(lmo, images, refiner_dir, coarse_dir, device, args.so3_grid_size, iterations,
-                      work / "eval", logs / "eval.log", timeout_s=max(60.0, left + 120))
-    base = baseline_ar(lmo, images)
-    phases["eval_s"] = round(time.time() - t, 1)
-    result.update(ar=scores["ar"], ar_mssd=scores["ar_mssd"], ar_mspd=scores["ar_mspd"], n_targets=scores["n_targets"],
-                  baseline_ar=base["ar"], baseline_n_targets=base["n_targets"], eval_images=len(images),
-                  eval_s_per_image=scores.get("s_per_image"), so3_grid_size=args.so3_grid_size,
-                  eval_refiner_iterations=iterations,
-                  beats_baseline_2x=bool(scores["ar"] >= 2 * base["ar"] and base["ar"] > 0))
+    result.update(evaluate_runs(lmo, refiner_dir, coarse_dir, device, work, n_images, args.so3_grid_size, iterations,
+                                timeout_s=max(60.0, left + 120)))
+    phases["eval_s"] = result.pop("eval_s")
     phases["total_s"] = round(time.time() - t_start, 1)
     result["phases"] = phases
 
@@ -295,7 +303,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--so3-grid-size", type=int, default=72)
     p.add_argument("--n-refiner-iterations", type=int, default=None,
                    help="refiner iterations at evaluation (default: the estimator's on a GPU, 1 on a CPU)")
+    p.add_argument("--evaluate-runs", default=None, metavar="RUNS",
+                   help="only evaluate RUNS/refiner + RUNS/coarse (no data, no training); prints the JSON")
     args = p.parse_args(argv)
+    if args.evaluate_runs:
+        lmo = Path(args.lmo) if args.lmo else _default_lmo()
+        runs = Path(args.evaluate_runs)
+        out = evaluate_runs(lmo, runs / "refiner", runs / "coarse", "cuda" if args.device == "cuda" else "cpu",
+                            Path(args.work or tempfile.mkdtemp(prefix="megapose_eval_")), args.eval_images,
+                            args.so3_grid_size, args.n_refiner_iterations)
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        (Path(args.out) / "evaluation.json").write_text(json.dumps(out, indent=1, sort_keys=True))
+        print(json.dumps(out, sort_keys=True))
+        return 0
     result = run(args)
     print(json.dumps({k: result[k] for k in ("samples_seen", "refiner_samples_per_s", "ar", "baseline_ar",
                                              "n_targets", "beats_baseline_2x")}, sort_keys=True))
