@@ -10,7 +10,8 @@ same path end to end on a CPU, in CI). The budget is split into phases:
   pybullet random-URDF meshes are used where pybullet_data exists, else procedural objects only;
 * training (~58 %): the embedded model's architecture (``EMBEDDED_BACKBONE`` on ``EMBEDDED_RENDER_SIZE``
   crops), refiner and coarse side by side on a GPU (each with data-loading workers), one after the
-  other on a CPU; float16 checkpoints; the official schedule shape over the phase's length;
+  other on a CPU; float16 checkpoints; the official schedule shape over the phase's length; the
+  refiner's x-y outputs train at 20x scale (``--vxvy-scale``, folded into the saved weights);
 * evaluation (the rest): the trained pair on the public LM-O images with GT boxes (``megapose-eval run``)
   and, on the same targets, the no-network baseline (identity rotation placed by the auto-depth rule in
   the GT box), so that both numbers come from the same run.
@@ -34,6 +35,7 @@ from pathlib import Path
 DATA_FRACTION = 0.22
 TRAIN_FRACTION = 0.58
 LMO_SCENE = 2
+VXVY_SCALE = 20   # the refiner's x-y outputs train at this scale (folded into the checkpoint)
 
 
 def _default_lmo() -> Path | None:
@@ -124,6 +126,8 @@ def train(kind: str, folders: list[Path], run_dir: Path, minutes: float, device:
                        "--no-tensorboard", "--log-every", "5"]
     if threads:
         cmd += ["--threads", str(threads)]
+    if kind == "refiner":
+        cmd += ["--vxvy-scale", str(VXVY_SCALE)]
     return _run_logged(cmd, log)
 
 
