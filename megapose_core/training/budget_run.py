@@ -13,8 +13,9 @@ same path end to end on a CPU, in CI). The budget is split into phases:
   other on a CPU; float16 checkpoints; the official schedule shape over the phase's length; the
   refiner's x-y outputs train at 20x scale (``--vxvy-scale``, folded into the saved weights);
 * evaluation (the rest): the trained pair on the public LM-O images with GT boxes (``megapose-eval run``)
-  and, on the same targets, the no-network baseline (identity rotation placed by the auto-depth rule in
-  the GT box), so that both numbers come from the same run.
+  and, on the same targets, the no-network baseline (the official auto-depth translation from the GT box
+  with a random rotation, mean of 5 draws; the identity rotation reported beside), so that both numbers
+  come from the same run.
 
 ``OUT`` receives ``result.json``, ``refiner/`` and ``coarse/`` (config.yaml, checkpoint.pth.tar, log.csv)
 and the refiner's loss curves (8 files: what a device call brings back).
@@ -36,6 +37,7 @@ DATA_FRACTION = 0.22
 TRAIN_FRACTION = 0.58
 LMO_SCENE = 2
 VXVY_SCALE = 20   # the refiner's x-y outputs train at this scale (folded into the checkpoint)
+BASELINE_SEEDS = 5
 
 
 def _default_lmo() -> Path | None:
@@ -131,8 +133,12 @@ def train(kind: str, folders: list[Path], run_dir: Path, minutes: float, device:
     return _run_logged(cmd, log)
 
 
-def baseline_ar(lmo: Path, images: list[int]) -> dict:
-    """BOP scores of the no-network baseline on the GT boxes of ``images`` (LM-O scene 2)."""
+def baseline_ar(lmo: Path, images: list[int], rotation_seed: int | None = None) -> dict:
+    """BOP scores of the no-network baseline on the GT boxes of ``images`` (LM-O scene 2).
+
+    The pose of each box: the official auto-depth rule with the identity rotation, or with a uniformly
+    random rotation drawn from ``rotation_seed`` (one per target).
+    """
     import numpy as np
     import torch
 
@@ -147,6 +153,7 @@ def baseline_ar(lmo: Path, images: list[int]) -> dict:
     info = json.loads((scene_dir / "scene_gt_info.json").read_text())
     targets = {(t.im_id, t.obj_id) for t in dataset.targets if t.scene_id == LMO_SCENE}
     meshes = MeshDatabase.from_folder(lmo / "models", units="mm")
+    gen = torch.Generator().manual_seed(rotation_seed) if rotation_seed is not None else None
     rows = []
     for im_id in images:
         K = torch.as_tensor(np.asarray(dataset.scene(LMO_SCENE).K[im_id], np.float32))[None]
@@ -156,12 +163,22 @@ def baseline_ar(lmo: Path, images: list[int]) -> dict:
                 continue
             label = f"obj_{g['obj_id']:06d}"
             box = torch.tensor([[x, y, x + w, y + h]], dtype=torch.float32)
-            TCO = poses_from_boxes_autodepth(box, meshes.all_points([label]), K, torch.eye(3)[None])[0].numpy()
+            R = torch.eye(3)[None] if gen is None else random_rotations(1, gen)
+            TCO = poses_from_boxes_autodepth(box, meshes.all_points([label]), K, R)[0].numpy()
             rows.append(dict(scene_id=LMO_SCENE, im_id=im_id, obj_id=g["obj_id"], score=1.0, R=TCO[:3, :3],
                              t=TCO[:3, 3] * 1000.0, time=0.0))
     ran = {(LMO_SCENE, i) for i in images}
     dataset.targets = [t for t in dataset.targets if (t.scene_id, t.im_id) in ran]
     return evaluate_bop19(dataset, Bop19Results.from_rows(rows), EvalConfig(), renderer="auto").summary()
+
+
+def random_rotations(n: int, generator):
+    """[n, 3, 3] uniformly random rotations (normalised Gaussian quaternions)."""
+    import torch
+
+    from ..geometry.rotations import quat_to_rotmat
+    q = torch.randn(n, 4, generator=generator)
+    return quat_to_rotmat(q / q.norm(dim=1, keepdim=True))
 
 
 def evaluate(lmo: Path, images: list[int], refiner: Path, coarse: Path, device: str, so3_grid_size: int,
@@ -185,10 +202,15 @@ def evaluate_runs(lmo: Path, refiner: Path, coarse: Path, device: str, work: Pat
     t = time.time()
     scores = evaluate(lmo, images, refiner, coarse, device, so3_grid_size, n_refiner_iterations, work / "eval",
                       work / "logs" / "eval.log", timeout_s)
-    base = baseline_ar(lmo, images)
+    # The baseline: translation from the box (official auto-depth rule), rotation drawn at random (mean over
+    # BASELINE_SEEDS draws); the identity rotation is reported too (a fixed rotation can be much worse).
+    draws = [baseline_ar(lmo, images, rotation_seed=seed) for seed in range(BASELINE_SEEDS)]
+    identity = baseline_ar(lmo, images)
+    base = {k: sum(d[k] for d in draws) / len(draws) for k in ("ar", "ar_mssd", "ar_mspd")}
     return dict(ar=scores["ar"], ar_mssd=scores["ar_mssd"], ar_mspd=scores["ar_mspd"], n_targets=scores["n_targets"],
                 baseline_ar=base["ar"], baseline_ar_mssd=base["ar_mssd"], baseline_ar_mspd=base["ar_mspd"],
-                baseline_n_targets=base["n_targets"], eval_images=len(images),
+                baseline_ar_draws=[round(d["ar"], 5) for d in draws], baseline_ar_identity=identity["ar"],
+                baseline_n_targets=identity["n_targets"], eval_images=len(images),
                 eval_s_per_image=scores.get("s_per_image"), so3_grid_size=so3_grid_size,
                 eval_refiner_iterations=n_refiner_iterations, eval_s=round(time.time() - t, 1),
                 beats_baseline_2x=bool(scores["ar"] >= 2 * base["ar"] and base["ar"] > 0))
