@@ -162,7 +162,8 @@ def _find_image(folder: Path, im_id: int, exts: Sequence[str]) -> Optional[Path]
 
 def resize_observation(rgb: np.ndarray, depth: Optional[np.ndarray], mask: Optional[np.ndarray], K: np.ndarray,
                        box: np.ndarray, hw: Tuple[int, int]):
-    """Official ``CropResizeToAspectTransform``: centre-crop to the aspect of ``hw`` then resize; K and box follow."""
+    """Official ``CropResizeToAspectTransform``: centre-crop to the aspect of ``hw`` then resize (:func:`cut_region`
+    of that centre box); K and box follow."""
     H, W = rgb.shape[:2]
     th, tw = hw
     if (H, W) == (th, tw):
@@ -173,21 +174,7 @@ def resize_observation(rgb: np.ndarray, depth: Optional[np.ndarray], mask: Optio
         x0, y0 = (W - cw) / 2, (H - ch) / 2
     else:
         ch, cw, x0, y0 = H, W, 0.0, 0.0
-    sx, sy = tw / cw, th / ch
-    # Pixel centres at integers: u' + 0.5 = sx (u - x0 + 0.5), as K below.
-    M = np.array([[sx, 0, sx * (0.5 - x0) - 0.5], [0, sy, sy * (0.5 - y0) - 0.5]], dtype=np.float64)
-    rgb = cv2.warpAffine(rgb, M, (tw, th), flags=cv2.INTER_LINEAR)
-    if depth is not None:
-        depth = cv2.warpAffine(depth, M, (tw, th), flags=cv2.INTER_NEAREST)
-    if mask is not None:
-        mask = cv2.warpAffine(mask.astype(np.uint8), M, (tw, th), flags=cv2.INTER_NEAREST) > 0
-    K = K.copy()
-    K[0, 0] *= sx
-    K[1, 1] *= sy
-    K[0, 2] = (K[0, 2] - x0 + 0.5) * sx - 0.5
-    K[1, 2] = (K[1, 2] - y0 + 0.5) * sy - 0.5
-    box = np.array([(box[0] - x0) * sx, (box[1] - y0) * sy, (box[2] - x0) * sx, (box[3] - y0) * sy], np.float32)
-    return rgb, depth, mask, K, box
+    return cut_region(rgb, depth, mask, K, box, np.array([x0, y0, x0 + cw, y0 + ch]), (th, tw))
 
 
 OBJECT_REGION_SCALE = 2.0   # the object region spans this many crop boxes of the GT pose
@@ -203,16 +190,15 @@ def object_region_box(K: np.ndarray, TCO: np.ndarray, box_obj: np.ndarray, regio
     Args:
         K: [3, 3]; TCO: [4, 4] metres; box_obj: (x1, y1, x2, y2) of the whole projected object.
     """
-    from ..geometry.crops import CROP_MARGIN
+    from ..geometry.crops import crop_boxes
     t = TCO[:3, 3].astype(np.float64)
     z = max(float(t[2]), 1e-3)
-    uc, vc = K[0, 0] * t[0] / z + K[0, 2], K[1, 1] * t[1] / z + K[1, 2]
-    r = region_hw[1] / region_hw[0]
-    xdist = max(abs(box_obj[0] - uc), abs(box_obj[2] - uc), 1.0)
-    ydist = max(abs(box_obj[1] - vc), abs(box_obj[3] - vc), 1.0)
-    half_w = scale * CROP_MARGIN * max(xdist, ydist * r)
-    half_h = half_w / r
-    return np.array([uc - half_w, vc - half_h, uc + half_w, vc + half_h], np.float64)
+    centre = np.array([K[0, 0] * t[0] / z + K[0, 2], K[1, 1] * t[1] / z + K[1, 2]])
+    box_obj = np.asarray(box_obj, np.float64)   # at least 1 px from the centre (degenerate boxes)
+    box_obj = np.concatenate((np.minimum(box_obj[:2], centre - 1), np.maximum(box_obj[2:], centre + 1)))
+    box = crop_boxes(torch.from_numpy(centre)[None], torch.from_numpy(box_obj)[None], region_hw)[0].numpy()
+    half = scale * (box[2:] - box[:2]) / 2
+    return np.concatenate((centre - half, centre + half))
 
 
 def cut_region(rgb: np.ndarray, depth: Optional[np.ndarray], mask: Optional[np.ndarray], K: np.ndarray,
@@ -220,7 +206,7 @@ def cut_region(rgb: np.ndarray, depth: Optional[np.ndarray], mask: Optional[np.n
     """Resample the ``region`` (x1, y1, x2, y2) of an observation to ``hw`` (H, W); K and box follow.
 
     Pixels outside the image are 0 (as roi_align reads them). Pixel-area convention as in
-    :func:`resize_observation`: u' + 0.5 = s (u − x1 + 0.5)... with s = W / (x2 − x1). A region much
+    :func:`resize_observation`: u' + 0.5 = s (u + 0.5 − x1) with s = W / (x2 − x1). A region much
     larger than ``hw`` is first reduced with area averaging (no aliasing), then warped.
 
     Args:

@@ -250,7 +250,7 @@ def run(args: argparse.Namespace) -> dict:
 
     # 1. data
     t = time.time()
-    n_proc = args.data_processes or (cores if gpu else max(1, cores))
+    n_proc = args.data_processes or cores
     data = generate_data(work, n_proc, DATA_FRACTION * budget_s / 60, args.placement or _placement(), logs)
     phases["data_s"] = round(time.time() - t, 1)
     result["data"] = data["stats"]
