@@ -36,6 +36,7 @@ setup(
             "megapose-infer = megapose_core.cli.infer:main",
             "megapose-train = megapose_core.cli.train:main",
             "megapose-demo = megapose_core.cli.demo:main",
+            "megapose-download = megapose_core.cli.download:main",
         ],
     },
 )

@@ -502,7 +502,7 @@ def test_missing_models_dir_gives_clear_error(tmp_path, monkeypatch):
     assert isinstance(err.value, FileNotFoundError)
     for needle in (str(missing), "refiner-rgbd-288182519", "coarse-rgb-906902141", "never downloads",
                    "python -m megapose.scripts.download --megapose_models", "happypose",
-                   "config.yaml", "checkpoint.pth.tar", "https://"):
+                   "config.yaml", "checkpoint.pth.tar", "https://", "megapose-download --models-dir"):
         assert needle in msg, needle
     monkeypatch.delenv("MEGAPOSE_MODELS_DIR", raising=False)
     monkeypatch.delenv("MEGAPOSE_DATA_DIR", raising=False)

@@ -3,7 +3,7 @@
 Three checkpoints exist: one RGB coarse network shared by every variant, an RGB refiner and an
 RGB-D refiner. They are looked up in a ``models_dir`` laid out like the official
 ``megapose-models/`` folder: ``<models_dir>/<run_id>/config.yaml`` + ``checkpoint.pth.tar``.
-This package never downloads anything.
+The node never downloads anything (``megapose-download`` fetches the run folders once).
 """
 from __future__ import annotations
 
@@ -114,7 +114,8 @@ def _how_to_get(models_dir: Optional[Path], run_ids: Tuple[str, ...]) -> str:
     where = str(models_dir) if models_dir is not None else "<models_dir>"
     files = f"{CONFIG_NAME} and {CHECKPOINT_NAME}"
     return (
-        "This package never downloads weights. Get the official MegaPose models with the official "
+        "The node never downloads weights. Get the official MegaPose models with "
+        f"`megapose-download --models-dir {where}`, or the official "
         "download script, `python -m megapose.scripts.download --megapose_models` (megapose6d, "
         "writes $MEGAPOSE_DATA_DIR/megapose-models) or `python -m happypose.toolbox.utils.download "
         "--megapose_models` (happypose), or copy the run folders from a mirror: "
