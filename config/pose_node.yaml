@@ -75,6 +75,10 @@
     use_depth: false
     # Only these labels are estimated (empty or unset = all).
     # labels: ["obj_000005", "obj_000008"]   (unset = every mesh of meshes_dir)
+    # Detector class id -> mesh label: an inline YAML map ({"5": obj_000005, "cup": mug}) or the path of a
+    # YAML file holding one; ids it does not name are taken as mesh labels. Published results carry the
+    # mesh label. Empty: class ids are the mesh labels.
+    label_map: ""
     # Largest stamp difference (s) between the image and the other streams of a set.
     sync_tolerance_s: 0.01
     # Messages kept per stream while waiting for a complete set.
@@ -89,6 +93,11 @@
     publish_tf: true
     # Prefix of the objects' TF child frames.
     tf_prefix: "megapose/"
+    # Publish each tracked object to MoveIt's planning scene: moveit_msgs/CollisionObject on
+    # /collision_object (reliable), id = <tf_prefix><label>[_n], header = the image's, the mesh decimated
+    # to at most 1000 triangles (metres); ADD on first sight, MOVE while tracked, REMOVE when the track is
+    # lost, on ~/reset and at shutdown.
+    publish_collision_objects: false
     # Torch CPU threads (0 = torch default).
     num_threads: 0
     # Period of the /diagnostics message (s).

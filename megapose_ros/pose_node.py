@@ -5,10 +5,12 @@ detections (vision_msgs/Detection2DArray), depth (sensor_msgs/Image, only with u
 matched by header stamp; a single worker thread processes the newest complete set (older ones are dropped
 and counted) and publishes, each with the header of the input image:
   /megapose/poses       geometry_msgs/PoseStamped, one per object per processed frame
+  ~/objects/<label>[_n]/pose  geometry_msgs/PoseStamped, one topic per tracked instance (instance_topics)
   /megapose/detections  vision_msgs/Detection3DArray
   /megapose/markers     visualization_msgs/MarkerArray
   /megapose/overlay     sensor_msgs/Image (with publish_overlay)
   /tf                   tf2_msgs/TFMessage, a frame per object (with publish_tf; see frame_names)
+  /collision_object     moveit_msgs/CollisionObject (with publish_collision_objects; see collision_scene)
 and /diagnostics (diagnostic_msgs/DiagnosticArray) every second. Service ~/reset (std_srvs/Trigger)
 forgets the tracks. Bad input never stops the node: the frame is skipped, a throttled warning names the
 problem and the diagnostics count it.
@@ -49,9 +51,13 @@ from vision_msgs.msg import Detection2DArray, Detection3DArray
 from visualization_msgs.msg import MarkerArray
 
 from megapose_core.geometry.camera import image_geometry_problem
+from megapose_core.object_symmetries import SymmetricPoseFilter, load_symmetries
 from megapose_core.openmp_env import prefer_short_openmp_spin
 from megapose_ros.flow import HeapTrimmer, KeyedThrottle, LatestSlot, RateMeter, StaleFrameGate
+from megapose_ros.collision_scene import CollisionScene
 from megapose_ros.frame_names import InstanceFrameNames
+from megapose_ros.instance_topics import InstancePublishers
+from megapose_ros.label_map import map_label, parse_label_map
 from megapose_ros.overlay import draw_overlay
 from megapose_ros.time_sync import ApproximateTimeSync, stamp_ns
 from megapose_ros.tracking import PoseTracker
@@ -67,6 +73,7 @@ NODE_NAME = "megapose"
 SO3_GRID_SIZES = (72, 512, 576, 4608)  # megapose_core.hypotheses.SO3_GRID_SIZES (+ 512, an alias of 576)
 SYNC_POLL_PERIOD_S = 0.003  # how often the wall-clock detections timeout is checked (when on)
 HEAP_TRIM_PERIOD_S = 5.0  # free C-heap pages go back to the system this often (flow.HeapTrimmer)
+COLLISION_MESH_MAX_FACES = 1000  # triangles of a planning-scene mesh (collision checks scale with it)
 SHUTDOWN_JOIN_S = 1.0  # the worker gets this long to finish its frame; SIGINT/SIGTERM exit within 2 s
 
 # name -> (default, description). Types follow the defaults; `labels` is a string array.
@@ -124,6 +131,9 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
                           "False: always process the newest frame."),
     "use_depth": (False, "Also subscribe to depth (16UC1 mm or 32FC1 m) and give it to the estimator."),
     "labels": (Parameter.Type.STRING_ARRAY, "Only these labels are estimated (empty or unset = all)."),
+    "label_map": ("", "Detector class id -> mesh label: an inline YAML map ({\"5\": obj_000005, \"cup\": mug}) or "
+                  "the path of a YAML file holding one; ids it does not name are taken as mesh labels. Published "
+                  "results carry the mesh label. Empty: class ids are the mesh labels."),
     "sync_tolerance_s": (0.01, "Largest stamp difference (s) between the image and the other streams of a set."),
     "sync_queue_size": (10, "Messages kept per stream while waiting for a complete set."),
     "reliable_qos": (False, "Subscribe with reliable QoS instead of the sensor-data (best effort) profile."),
@@ -132,6 +142,11 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
                    "stamp, child = <tf_prefix><label> (further instances of a label: <tf_prefix><label>_2, _3, "
                    "... stable while tracked)."),
     "tf_prefix": ("megapose/", "Prefix of the objects' TF child frames."),
+    "publish_collision_objects": (False, "Publish each tracked object to MoveIt's planning scene: "
+                                  "moveit_msgs/CollisionObject on /collision_object (reliable), id = "
+                                  "<tf_prefix><label>[_n], header = the image's, the mesh decimated to at most "
+                                  f"{COLLISION_MESH_MAX_FACES} triangles (metres); ADD on first sight, MOVE while "
+                                  "tracked, REMOVE when the track is lost, on ~/reset and at shutdown."),
     "num_threads": (0, "Torch CPU threads (0 = torch default)."),
     "diagnostics_period_s": (1.0, "Period of the /diagnostics message (s)."),
     "warn_throttle_s": (5.0, "At most one warning per problem kind per this many seconds."),
@@ -209,6 +224,14 @@ class PoseNode(Node):
         # /tf as tf2_ros' TransformBroadcaster publishes it (reliable, depth 100).
         self._pub_tf = self.create_publisher(TFMessage, "/tf", QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
         self._frame_names = InstanceFrameNames(self.cfg["tf_prefix"])
+        self._instance_names = InstanceFrameNames("")   # ~/objects/<label>[_n]/pose (instance_topics)
+        self._instance_pubs = InstancePublishers(lambda topic: self.create_publisher(PoseStamped, topic, 10))
+        self._collision_scene = CollisionScene()
+        self._collision_meshes: dict = {}   # label -> shape_msgs/Mesh, loaded by the worker
+        self._last_header = None
+        self._pub_collision = (self.create_publisher(_collision_object_type(), "/collision_object",
+                                                     QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+                               if self.cfg["publish_collision_objects"] else None)
         self._marker_ids: set[int] = set()
         self._distortion_warned = False
         self._mesh_resources: dict = {}
@@ -265,6 +288,10 @@ class PoseNode(Node):
             (cfg["num_threads"] >= 0, "num_threads must be >= 0"),
             (cfg["diagnostics_period_s"] > 0, "diagnostics_period_s must be > 0"),
         ]
+        try:
+            cfg["label_map_parsed"] = parse_label_map(cfg["label_map"])
+        except ValueError as e:
+            checks.append((False, str(e)))
         errors = [msg for ok, msg in checks if not ok]
         if errors:
             raise ConfigError("; ".join(errors))
@@ -375,6 +402,34 @@ class PoseNode(Node):
             track_refiner_iterations=cfg["track_refiner_iterations"],
             max_new_objects_per_frame=cfg["max_new_objects_per_frame"], make_detection=Detection)
         self._mesh_resources = self._find_mesh_resources()
+        self._symmetric_poses = SymmetricPoseFilter(self._load_symmetries(list(est.labels)))
+        if self._pub_collision is not None:
+            self._collision_meshes = self._load_collision_meshes(list(est.labels))
+
+    def _load_collision_meshes(self, labels: list[str]) -> dict:
+        """label -> shape_msgs/Mesh (metres, at most COLLISION_MESH_MAX_FACES triangles)."""
+        from megapose_core.meshes import find_mesh_files, load_mesh, simplified_mesh
+        from msg_adapters.collision_objects import mesh_to_shape_msg
+        files = find_mesh_files(self.cfg["meshes_dir"])
+        out = {}
+        for label in labels:
+            if label not in files:
+                continue
+            mesh = simplified_mesh(load_mesh(files[label], label, self.cfg["mesh_units"]), COLLISION_MESH_MAX_FACES)
+            out[label] = mesh_to_shape_msg(mesh.vertices, mesh.faces)
+        return out
+
+    def _load_symmetries(self, labels: list[str]) -> dict:
+        """Symmetries of the labels from meshes_dir (models_info.json, symmetries.yaml); {} on a problem."""
+        from megapose_core.meshes import UNIT_SCALES
+        try:
+            symmetries = load_symmetries(self.cfg["meshes_dir"], labels, UNIT_SCALES[self.cfg["mesh_units"]])
+        except ValueError as e:
+            self._problem("config", f"symmetries not used: {e}")
+            return {}
+        if symmetries:
+            self.get_logger().info(f"symmetric labels (published poses do not flip): {sorted(symmetries)}")
+        return symmetries
 
     def _find_mesh_resources(self) -> dict:
         """label -> MeshResource (file:// URI and scale) for the RViz markers; {} (cubes) if not found."""
@@ -411,6 +466,9 @@ class PoseNode(Node):
                 self._reset_requested.clear()
                 self._tracker.reset()
                 self._frame_names.reset()
+                self._instance_names.reset()
+                self._symmetric_poses.reset()
+                self._publish_collision_ops(self._collision_scene.clear())
                 self.get_logger().info("tracks reset")
             elif self._skip_stale(frame):
                 continue
@@ -474,6 +532,8 @@ class PoseNode(Node):
         boxes, rejected = detections_to_boxes_checked(frame["detections"], (h, w))
         for reason in rejected:
             self._problem("detection", reason)
+        if self.cfg["label_map_parsed"]:
+            boxes = [b._replace(label=map_label(self.cfg["label_map_parsed"], b.label)) for b in boxes]
         if self.cfg["labels"]:
             boxes = [b for b in boxes if b.label in self.cfg["labels"]]
         return rgb, K, boxes, depth
@@ -516,10 +576,21 @@ class PoseNode(Node):
         self._output_rate.tick()
 
     def _publish(self, header, tracks, rgb, K) -> None:
-        objects = [ObjectPose(t.label, t.TCO, t.score, self._tracker.extents(t.label), t.track_id) for t in tracks]
+        # Of a symmetric object's equivalent poses, the one nearest the pose published last for its track.
+        poses = self._symmetric_poses.publishable([(t.track_id, t.label, t.TCO) for t in tracks])
+        objects = [ObjectPose(t.label, TCO, t.score, self._tracker.extents(t.label), t.track_id)
+                   for t, TCO in zip(tracks, poses)]
         try:
-            for obj in objects:
-                self._pub_pose.publish(pose_to_msg(obj.TCO, header))
+            instances = self._instance_names.names([(o.object_id, o.label) for o in objects])
+            for obj, instance in zip(objects, instances):
+                pose = pose_to_msg(obj.TCO, header)
+                self._pub_pose.publish(pose)
+                self._instance_pubs.publish(instance, pose)
+            self._last_header = header
+            if self._pub_collision is not None:
+                prefix = self.cfg["tf_prefix"]
+                self._publish_collision_ops(self._collision_scene.update(
+                    [(prefix + instance, o.label, o.TCO) for o, instance in zip(objects, instances)]), header)
             self._pub_det.publish(poses_to_detection3d_array(objects, header))
             markers, self._marker_ids = poses_to_marker_array(objects, header, self._marker_ids, self._mesh_resources)
             self._pub_markers.publish(markers)
@@ -535,6 +606,21 @@ class PoseNode(Node):
         except Exception as e:  # e.g. a non-rigid pose, or publishing during shutdown
             if not self._stop.is_set():
                 self._problem("publish", f"{type(e).__name__}: {e}")
+
+    def _publish_collision_ops(self, ops, header=None) -> None:
+        """Publish planning-scene operations [(add|move|remove, id, label, TCO)] (see collision_scene)."""
+        if self._pub_collision is None or not ops:
+            return
+        from msg_adapters.collision_objects import collision_object
+        if header is None:   # a removal outside a frame: the frame of the last image, now
+            from std_msgs.msg import Header
+            header = Header(frame_id=self._last_header.frame_id if self._last_header is not None else "",
+                            stamp=self.get_clock().now().to_msg())
+        for operation, object_id, label, TCO in ops:
+            if operation == "add" and label not in self._collision_meshes:
+                continue   # no mesh file for it: not in the planning scene
+            self._pub_collision.publish(collision_object(object_id, operation, header, TCO,
+                                                         self._collision_meshes.get(label)))
 
     # ----------------------------------------------------------------- diagnostics
     def diagnostics_status(self) -> dict[str, Any]:
@@ -606,7 +692,18 @@ class PoseNode(Node):
         self._stop.set()
         self._slot.close()
         self._worker.join(timeout_s)
+        try:
+            self._publish_collision_ops(self._collision_scene.clear())   # nothing left in the planning scene
+        except Exception:
+            pass
         return not self._worker.is_alive()
+
+
+def _collision_object_type():
+    """moveit_msgs/CollisionObject, imported only with publish_collision_objects (the real moveit_msgs, or
+    the stand-in built from ros_interfaces/)."""
+    from moveit_msgs.msg import CollisionObject
+    return CollisionObject
 
 
 def _image_stamp(frame: dict[str, Any]) -> int | None:

@@ -56,7 +56,8 @@ has_real() {  # $1 = package, $2 = one of its messages
   PYTHONPATH="$(ws_stripped "${PYTHONPATH:-}")" LD_LIBRARY_PATH="$(ws_stripped "${LD_LIBRARY_PATH:-}")" "$PY" -c \
     "from $1.msg import $2 as M; M.__class__.__import_type_support__()" >/dev/null 2>&1
 }
-declare -A probe_msg=([vision_msgs]=Detection2DArray [tf2_msgs]=TFMessage)
+declare -A probe_msg=([vision_msgs]=Detection2DArray [tf2_msgs]=TFMessage [moveit_msgs]=CollisionObject
+                      [object_recognition_msgs]=ObjectType)
 real_interfaces=""
 colcon_paths=(.)
 for d in ros_interfaces/*/; do

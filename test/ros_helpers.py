@@ -160,9 +160,11 @@ def _node_probe(seconds: float) -> dict:
 
 
 def _fake_node(argv: list[str]) -> None:
-    """Run the pose node with a stand-in estimator (one label 'mug', 10 cm cube, the pose back-projected
-    from the box centre at 1 m): exercises the node's wiring without networks. With the environment
-    variable FAKE_ESTIMATE_SLEEP_S, estimate() first sleeps that long (a slow estimator)."""
+    """Run the pose node with a stand-in estimator (one label 'mug', or the comma-separated FAKE_LABELS;
+    10 cm cube, the pose back-projected from the box centre at 1 m): exercises the node's wiring without
+    networks. With the environment variable FAKE_ESTIMATE_SLEEP_S, estimate() first sleeps that long (a slow estimator); with
+    FAKE_TRACK_FLIP, track() turns each pose by 180° about the object's z axis (a symmetric object's
+    estimates flipping)."""
     import dataclasses
     import types
 
@@ -175,7 +177,7 @@ def _fake_node(argv: list[str]) -> None:
         score: float | None = None
 
     class PoseEstimator:
-        labels = ["mug"]
+        labels = os.environ.get("FAKE_LABELS", "mug").split(",")
         requires_depth = False
 
         @classmethod
@@ -197,6 +199,9 @@ def _fake_node(argv: list[str]) -> None:
                                           box=d.box, timings={}, error=None) for d in detections]
 
         def track(self, rgb, K, previous, depth=None, n_refiner_iterations=1):
+            if os.environ.get("FAKE_TRACK_FLIP"):   # every result turned by 180° about the object z axis
+                flip = np.diag([-1.0, -1.0, 1.0, 1.0])
+                previous = [(l, T @ flip) for l, T in previous]
             return [types.SimpleNamespace(label=l, TCO=T, score=0.8, coarse_score=0.8, box=None, timings={},
                                           error=None) for l, T in previous]
 

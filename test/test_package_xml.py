@@ -36,6 +36,7 @@ def test_manifest_is_valid_format_3_with_the_rosdep_keys(monkeypatch):
             "sensor_msgs": "sensor_msgs", "geometry_msgs": "geometry_msgs", "std_msgs": "std_msgs",
             "std_srvs": "std_srvs", "vision_msgs": "vision_msgs", "visualization_msgs": "visualization_msgs",
             "diagnostic_msgs": "diagnostic_msgs", "tf2_msgs": "tf2_msgs", "launch": "launch",
+            "shape_msgs": "shape_msgs", "moveit_msgs": "moveit_msgs", "lifecycle_msgs": "lifecycle_msgs",
             "launch_ros": "launch_ros", "pybullet": "python3-pybullet-pip", "pybullet_data": "python3-pybullet-pip"}
     imported = set()
     for folder in ("megapose_core", "megapose_ros", "msg_adapters", "launch"):
