@@ -93,6 +93,10 @@
     publish_tf: true
     # Prefix of the objects' TF child frames.
     tf_prefix: "megapose/"
+    # Configure and activate at start, as an unmanaged node. False: a managed node waiting in unconfigured
+    # for its lifecycle transitions (configure loads meshes and model, activate subscribes and processes,
+    # deactivate unsubscribes: no CPU, model and tracks kept).
+    autostart: true
     # Publish each tracked object to MoveIt's planning scene: moveit_msgs/CollisionObject on
     # /collision_object (reliable), id = <tf_prefix><label>[_n], header = the image's, the mesh decimated
     # to at most 1000 triangles (metres); ADD on first sight, MOVE while tracked, REMOVE when the track is

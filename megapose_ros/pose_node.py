@@ -3,7 +3,8 @@
 Subscribes (relative names, remappable): image (sensor_msgs/Image), camera_info (sensor_msgs/CameraInfo),
 detections (vision_msgs/Detection2DArray), depth (sensor_msgs/Image, only with use_depth). The streams are
 matched by header stamp; a single worker thread processes the newest complete set (older ones are dropped
-and counted) and publishes, each with the header of the input image:
+and counted) and publishes, each with the header of the input image (while active: a lifecycle node, see
+megapose_ros.lifecycle, that configures and activates itself with autostart, the default):
   /megapose/poses       geometry_msgs/PoseStamped, one per object per processed frame
   ~/objects/<label>[_n]/pose  geometry_msgs/PoseStamped, one topic per tracked instance (instance_topics)
   /megapose/detections  vision_msgs/Detection3DArray
@@ -57,6 +58,7 @@ from megapose_ros.flow import HeapTrimmer, KeyedThrottle, LatestSlot, RateMeter,
 from megapose_ros.collision_scene import CollisionScene
 from megapose_ros.frame_names import InstanceFrameNames
 from megapose_ros.instance_topics import InstancePublishers
+from megapose_ros.lifecycle import ManagedPoseNode
 from megapose_ros.label_map import map_label, parse_label_map
 from megapose_ros.overlay import draw_overlay
 from megapose_ros.time_sync import ApproximateTimeSync, stamp_ns
@@ -142,6 +144,9 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
                    "stamp, child = <tf_prefix><label> (further instances of a label: <tf_prefix><label>_2, _3, "
                    "... stable while tracked)."),
     "tf_prefix": ("megapose/", "Prefix of the objects' TF child frames."),
+    "autostart": (True, "Configure and activate at start, as an unmanaged node. False: a managed node waiting in "
+                  "unconfigured for its lifecycle transitions (configure loads meshes and model, activate "
+                  "subscribes and processes, deactivate unsubscribes: no CPU, model and tracks kept)."),
     "publish_collision_objects": (False, "Publish each tracked object to MoveIt's planning scene: "
                                   "moveit_msgs/CollisionObject on /collision_object (reliable), id = "
                                   "<tf_prefix><label>[_n], header = the image's, the mesh decimated to at most "
@@ -163,8 +168,9 @@ class ConfigError(ValueError):
     """A parameter value the node cannot run with."""
 
 
-class PoseNode(Node):
-    """Parameters, subscriptions, stamp sync, one worker thread, publishers, ~/reset and diagnostics."""
+class PoseNode(ManagedPoseNode):
+    """Parameters, subscriptions, stamp sync, one worker thread, publishers, ~/reset and diagnostics; a
+    lifecycle node (see megapose_ros.lifecycle) that starts itself with `autostart`."""
 
     def __init__(self, **node_kwargs):
         super().__init__(NODE_NAME, **node_kwargs)
@@ -193,7 +199,7 @@ class PoseNode(Node):
         self._model_name = (f"{Path(self.cfg['coarse_run_dir']).name}+{Path(self.cfg['refiner_run_dir']).name}"
                             if self.cfg["coarse_run_dir"] else self.cfg["model"])
         self._model_note = ""   # why the model running is not the one asked for (diagnostics)
-        self._state = "starting"  # starting | loading | ready | failed
+        self._state = "starting"  # starting | unconfigured | loading | ready | failed
         self._throttle = KeyedThrottle(self.cfg["warn_throttle_s"])
 
         # Inputs: sync -> one-slot mailbox -> worker.
@@ -213,7 +219,9 @@ class PoseNode(Node):
         else:
             qos = qos_profile_sensor_data
         types = {"image": Image, "camera_info": CameraInfo, "detections": Detection2DArray, "depth": Image}
-        self._subs = [self.create_subscription(types[s], s, partial(self._on_message, s), qos) for s in streams]
+        # Created on activate, destroyed on deactivate (megapose_ros.lifecycle).
+        self._subscription_specs = [(types[s], s, partial(self._on_message, s), qos) for s in streams]
+        self._subs: list = []
 
         # Outputs.
         self._pub_pose = self.create_publisher(PoseStamped, "/megapose/poses", 10)
@@ -241,11 +249,16 @@ class PoseNode(Node):
         self._srv_reset = self.create_service(Trigger, "~/reset", self._on_reset)
         self._diag_timer = self.create_timer(self.cfg["diagnostics_period_s"], self._publish_diagnostics)
 
-        self._stop = threading.Event()
+        self._stop = threading.Event()   # of the current worker (started on configure)
+        self._loaded = threading.Event()
         self._heap_trimmer = HeapTrimmer(HEAP_TRIM_PERIOD_S)
         self._tracker = None
-        self._worker = threading.Thread(target=self._worker_main, name="megapose_worker", daemon=True)
-        self._worker.start()
+        self._worker: threading.Thread | None = None
+        if self.cfg["autostart"]:
+            self.start_autostart()
+        else:
+            self._state = "unconfigured"
+            self.get_logger().info("autostart is off: waiting for the lifecycle transitions configure, activate")
         self.get_logger().info(
             f"mode={self.cfg['mode']} model={self._model_name} device={self.cfg['device']} inputs={streams} "
             f"({'reliable' if self.cfg['reliable_qos'] else 'sensor-data'} QoS"
@@ -441,7 +454,32 @@ class PoseNode(Node):
         scale = UNIT_SCALES[self.cfg["mesh_units"]]
         return {label: MeshResource(path.resolve().as_uri(), scale) for label, path in files.items()}
 
-    def _worker_main(self) -> None:
+    # ----------------------------------------------------------------- lifecycle hooks (megapose_ros.lifecycle)
+    def _subscribe(self) -> None:
+        if not self._subs:
+            self._subs = [self.create_subscription(*spec) for spec in self._subscription_specs]
+
+    def _unsubscribe(self) -> None:
+        for sub in self._subs:
+            self.destroy_subscription(sub)
+        self._subs = []
+
+    def _start_worker(self) -> threading.Event:
+        """A new worker thread that loads the estimator, then processes frames; returns its stop event."""
+        self._stop, self._slot, self._loaded = threading.Event(), LatestSlot(), threading.Event()
+        self._worker = threading.Thread(target=self._worker_main, args=(self._stop, self._slot),
+                                        name="megapose_worker", daemon=True)
+        self._worker.start()
+        return self._stop
+
+    def _stop_worker(self) -> bool:
+        """Stop the worker (see `stop`) and forget the estimator and the tracks."""
+        ended = self.stop()
+        self._tracker = None
+        self._state = "unconfigured"
+        return ended
+
+    def _worker_main(self, stop: threading.Event, slot: LatestSlot) -> None:
         self._state = "loading"
         try:
             self._setup_estimator()
@@ -449,15 +487,17 @@ class PoseNode(Node):
             self._state = "failed"
             self._problem("estimator_setup", f"{type(e).__name__}: {e}", warn=False)
             self.get_logger().error(f"estimator setup failed, no poses will be published: {type(e).__name__}: {e}")
+            self._loaded.set()
             return
         self._state = "ready"
+        self._loaded.set()
         self.get_logger().info("estimator ready")
         wall_rule = self._sync.optional_wall_timeout_s is not None
-        while not self._stop.is_set():
+        while not stop.is_set():
             # With the wall-clock detections timeout the idle worker itself checks the sync every few ms
-            # (no executor timer: that would cost the executor thread CPU at every tick).
-            polling = wall_rule and self._sync.optional_wall_enabled
-            frame = self._slot.get(timeout=SYNC_POLL_PERIOD_S if polling else 0.2)
+            # (no executor timer: that would cost the executor thread CPU at every tick); not while inactive.
+            polling = wall_rule and self._sync.optional_wall_enabled and bool(self._subs)
+            frame = slot.get(timeout=SYNC_POLL_PERIOD_S if polling else 0.2)
             if frame is None and polling:
                 frame = self._sync.poll()
             if frame is None:
@@ -630,6 +670,7 @@ class PoseNode(Node):
             recent_error = self._last_error and time.monotonic() - self._last_error_time < 2 * self._throttle.period_s
             values = {
                 "state": self._state,
+                "lifecycle_state": self.lifecycle_state(),
                 "mode": self.cfg["mode"],
                 "model": self._model_name,
                 "model_requested": self.cfg["model"],
@@ -669,6 +710,8 @@ class PoseNode(Node):
             level, message = "error", f"estimator not available: {self._last_error}"
         elif self._state != "ready":
             level, message = "warn", f"estimator {self._state}"
+        elif values["lifecycle_state"] != "active":
+            level, message = "ok", f"{values['lifecycle_state']}: inputs not subscribed, {self._n_objects} objects kept"
         elif recent_error:
             level, message = "warn", self._last_error
         elif values["input_rate_hz"] > 0 and values["output_rate_hz"] == 0:
@@ -691,12 +734,13 @@ class PoseNode(Node):
         """Ask the worker to stop and wait up to `timeout_s`; True if it ended (a frame in progress may not)."""
         self._stop.set()
         self._slot.close()
-        self._worker.join(timeout_s)
+        if self._worker is not None:
+            self._worker.join(timeout_s)
         try:
             self._publish_collision_ops(self._collision_scene.clear())   # nothing left in the planning scene
         except Exception:
             pass
-        return not self._worker.is_alive()
+        return self._worker is None or not self._worker.is_alive()
 
 
 def _collision_object_type():
