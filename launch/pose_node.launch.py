@@ -5,7 +5,9 @@
         depth:=/camera/camera/aligned_depth_to_color/image_raw detections:=/detector/detections \
         model:=geometric use_depth:=true
 
-(the topics above are a RealSense's with depth aligned to colour). Arguments left empty keep the value of
+(the topics above are a RealSense's with depth aligned to colour). For a grasp stack add e.g.
+`publish_collision_objects:=true label_map:=/path/to/labels.yaml` (and `autostart:=false` to have a
+lifecycle manager configure and activate the node). Arguments left empty keep the value of
 the params file (default: the installed config/pose_node.yaml, every parameter with its default).
 Written to the ROS 2 Jazzy launch / launch_ros API.
 """
@@ -29,8 +31,11 @@ PARAMETER_ARGUMENTS = {
     "meshes_dir": "Folder of object meshes (<label>.ply or <label>/<mesh>).",
     "device": "Torch device: cpu | cuda | cuda:N.",
     "use_depth": "true: also subscribe to depth (needed by model geometric).",
+    "label_map": "Detector class id -> mesh label: a YAML file, or an inline map such as '{\"5\": obj_000005}'.",
+    "publish_collision_objects": "true: publish the objects to MoveIt's planning scene on /collision_object.",
+    "autostart": "false: start as an unconfigured managed node and wait for lifecycle transitions.",
 }
-BOOLEAN_PARAMETERS = ("use_depth",)
+BOOLEAN_PARAMETERS = ("use_depth", "publish_collision_objects", "autostart")
 
 
 def _node(context):

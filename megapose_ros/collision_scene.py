@@ -1,8 +1,8 @@
 """Which planning-scene operation each tracked object needs this frame (pure Python, no ROS).
 
 ADD once when an object id (``<tf_prefix><label>[_n]``, see frame_names) is first seen, MOVE while it is
-tracked, REMOVE when its track is lost (the id is absent from a frame) or on `clear` (~/reset,
-deactivation, shutdown).
+tracked, REMOVE when its track is lost (the id is absent from a frame) or on `clear` (~/reset, the
+lifecycle cleanup).
 """
 from __future__ import annotations
 

@@ -151,7 +151,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
                                   "moveit_msgs/CollisionObject on /collision_object (reliable), id = "
                                   "<tf_prefix><label>[_n], header = the image's, the mesh decimated to at most "
                                   f"{COLLISION_MESH_MAX_FACES} triangles (metres); ADD on first sight, MOVE while "
-                                  "tracked, REMOVE when the track is lost, on ~/reset and at shutdown."),
+                                  "tracked, REMOVE when the track is lost, on ~/reset and on the lifecycle cleanup."),
     "num_threads": (0, "Torch CPU threads (0 = torch default)."),
     "diagnostics_period_s": (1.0, "Period of the /diagnostics message (s)."),
     "warn_throttle_s": (5.0, "At most one warning per problem kind per this many seconds."),
@@ -737,8 +737,8 @@ class PoseNode(ManagedPoseNode):
         if self._worker is not None:
             self._worker.join(timeout_s)
         try:
-            self._publish_collision_ops(self._collision_scene.clear())   # nothing left in the planning scene
-        except Exception:
+            self._publish_collision_ops(self._collision_scene.clear())   # cleanup: nothing left in the scene
+        except Exception:   # after SIGINT the context is down: nothing can be published any more
             pass
         return self._worker is None or not self._worker.is_alive()
 

@@ -26,13 +26,19 @@ def _call(node, client, request, timeout_s=30.0):
 
 @pytest.mark.timeout(120)
 def test_lifecycle_transitions_over_dds(tmp_path):
+    import trimesh
     from lifecycle_msgs.msg import Transition
     from lifecycle_msgs.srv import ChangeState, GetState
+    from moveit_msgs.msg import CollisionObject
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
 
     from megapose_ros.client import PoseNodeClient, frame_messages, ros_process_env
     domain = random.randint(100, 199)
-    params = ["meshes_dir:=" + str(tmp_path), "mode:=track", "reliable_qos:=true", "autostart:=false",
-              "diagnostics_period_s:=0.3", "track_without_detections:=false"]
+    meshes = tmp_path / "meshes"
+    meshes.mkdir()
+    trimesh.creation.box(extents=(60.0, 60.0, 60.0)).export(meshes / "mug.ply")
+    params = ["meshes_dir:=" + str(meshes), "mode:=track", "reliable_qos:=true", "autostart:=false",
+              "diagnostics_period_s:=0.3", "track_without_detections:=false", "publish_collision_objects:=true"]
     argv = [sys.executable, HELPERS, "fake_node", "--ros-args"] + [a for p in params for a in ("-p", p)]
     log_path = tmp_path / "node.log"
     log = open(log_path, "w")
@@ -48,6 +54,9 @@ def test_lifecycle_transitions_over_dds(tmp_path):
         with PoseNodeClient(domain, reliable=True) as client:
             get_state = client.node.create_client(GetState, "/megapose/get_state")
             change_state = client.node.create_client(ChangeState, "/megapose/change_state")
+            scene = []
+            client.node.create_subscription(CollisionObject, "/collision_object", scene.append,
+                                            QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
             assert get_state.wait_for_service(30) and change_state.wait_for_service(30), node_log()
 
             def state():
@@ -99,6 +108,8 @@ def test_lifecycle_transitions_over_dds(tmp_path):
             later = dict(client.diagnostics)
             assert later["lifecycle_state"] == "inactive" and later["frames_processed"] == "3", later
             assert later["objects"] == "1" and later["state"] == "ready"
+            ops = [m.operation for m in scene]
+            assert ops == [CollisionObject.ADD, CollisionObject.MOVE, CollisionObject.MOVE], ops   # kept while inactive
 
             # activate again: processing resumes with the same track.
             assert transition(Transition.TRANSITION_ACTIVATE) is True
@@ -110,6 +121,8 @@ def test_lifecycle_transitions_over_dds(tmp_path):
             assert transition(Transition.TRANSITION_DEACTIVATE) and transition(Transition.TRANSITION_CLEANUP)
             assert state() == "unconfigured"
             assert client.wait_diagnostics(lambda v: v["state"] == "unconfigured", 5)
+            assert client.wait_for(lambda: scene[-1].operation == CollisionObject.REMOVE, 5), [m.operation for m in scene]
+            assert scene[-1].id == "megapose/mug" and len(scene) == 5   # + the MOVE of frame 7, the REMOVE
             assert transition(Transition.TRANSITION_CONFIGURE) is True and state() == "inactive"
             assert transition(Transition.TRANSITION_INACTIVE_SHUTDOWN) is True
             assert state() == "finalized"

@@ -181,3 +181,8 @@ def test_launch_file_arguments_match_the_node(monkeypatch):
     assert node.kwargs["parameters"] == ["/p.yaml", {"model": "geometric", "use_depth": True}]
     assert dict(node.kwargs["remappings"]) == {"image": "/cam/color", "camera_info": "/cam/info",
                                                "depth": "/cam/depth", "detections": "/det"}
+    # The grasp-pipeline switches (booleans as booleans, the label map as the string the node parses).
+    _LaunchConfiguration.values.update(publish_collision_objects="true", autostart="false", label_map="/maps/coco.yaml")
+    (node,) = opaque.kwargs["function"](None)
+    assert node.kwargs["parameters"][1] == {"model": "geometric", "use_depth": True, "publish_collision_objects": True,
+                                            "autostart": False, "label_map": "/maps/coco.yaml"}
