@@ -145,3 +145,38 @@ def test_filter_forgets_lost_tracks_and_passes_plain_labels():
     assert np.allclose(out[0], T) and np.allclose(out[1], F)
     assert np.allclose(filt.publishable([(3, "box", F)])[0], F)   # a new track starts from its estimate
     assert np.allclose(filt.publishable([(1, "box", F)])[0], F)   # track 1 was forgotten
+
+
+def test_score_and_icp_see_equivalent_poses_alike(tmp_path):
+    """The render-and-compare score and the ICP read only renders of the mesh, identical in equivalent
+    poses: for a box (a half turn about z maps it onto itself) the network scores T and T @ S alike, and
+    the rendered depth that the ICP registers is the same; a pose that is not equivalent scores otherwise."""
+    import torch
+    import trimesh
+
+    from megapose_core.inference.estimator import PoseEstimator
+    from megapose_core.inference.stages import Observation, score_poses
+    box = trimesh.creation.box(extents=(80.0, 60.0, 40.0))
+    box.visual.vertex_colors = np.tile([200, 120, 40, 255], (len(box.vertices), 1))
+    box.export(tmp_path / "box.ply")
+    (tmp_path / "symmetries.yaml").write_text(
+        "box: {symmetries_discrete: [[-1, 0, 0, 0,  0, -1, 0, 0,  0, 0, 1, 0,  0, 0, 0, 1]]}\n")
+    half_turn = load_symmetries(tmp_path, ["box"])["box"].discrete[1]
+    est = PoseEstimator.create(tmp_path, model="random:resnet18_width=0.25", so3_grid_size=72)
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    T = _pose(_rot([0.3, 1.0, 0.2], 0.8), [0.02, -0.01, 0.5])
+    other = T @ _pose(_rot([1, 0, 0], math.pi / 2), [0, 0, 0])   # not a symmetry of the box
+    poses = torch.as_tensor(np.stack([T, T @ half_turn, other]), dtype=torch.float32)
+    rng = np.random.default_rng(3)
+    image = torch.as_tensor(rng.random((1, 3, 480, 640)), dtype=torch.float32)
+    obs = Observation(images=image, K=torch.as_tensor(K[None], dtype=torch.float32))
+    logits = score_poses(est.coarse_model, obs, torch.zeros(3, dtype=torch.long), poses, ["box"] * 3, est.mesh_db,
+                         est.renderer).numpy()
+    assert abs(logits[0] - logits[1]) < 1e-3 * max(1.0, abs(logits[0] - logits[2]))
+    assert abs(logits[0] - logits[2]) > 1e-3
+    depth = est.renderer.render(["box"] * 3, poses, torch.as_tensor(np.stack([K] * 3), dtype=torch.float32),
+                                resolution=(480, 640), outputs=("depth",)).depth.numpy()
+    area = (depth[0] > 0).sum()
+    assert area > 1000
+    assert (np.abs(depth[0] - depth[1]) > 1e-4).sum() < 0.01 * area   # the same depth image, up to edge pixels
+    assert (np.abs(depth[0] - depth[2]) > 1e-4).sum() > 0.2 * area
