@@ -178,3 +178,17 @@ def test_offline_gives_a_clear_error(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 1
     assert "cannot reach the server" in err and "offline" in err and f"127.0.0.1:{port}" in err
+
+
+def test_progress_is_reported_per_file(server, tmp_path):
+    seen = {}
+
+    def progress(total, already, name):
+        seen[name] = [total, already, 0]
+
+        def tick(n):
+            seen[name][2] += n
+        return tick
+    download.download_models(tmp_path / "m", server.url, run_ids=[RUN_IDS[2]], progress=progress)
+    src = server.root / "megapose-models" / RUN_IDS[2]
+    assert seen == {p.name: [p.stat().st_size, 0, p.stat().st_size] for p in src.iterdir() if "epoch" not in p.name}
