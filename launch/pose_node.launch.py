@@ -31,7 +31,9 @@ PARAMETER_ARGUMENTS = {
     "meshes_dir": "Folder of object meshes (<label>.ply or <label>/<mesh>).",
     "device": "Torch device: cpu | cuda | cuda:N.",
     "use_depth": "true: also subscribe to depth (needed by model geometric).",
-    "label_map": "Detector class id -> mesh label: a YAML file, or an inline map such as '{\"5\": obj_000005}'.",
+    # A file path here: launch_ros may read an inline map given as an argument as YAML (untested here, no
+    # launch_ros on PyPI); an inline map belongs in params_file.
+    "label_map": "Path of a YAML file mapping detector class ids to mesh labels (one 'id: label' per line).",
     "publish_collision_objects": "true: publish the objects to MoveIt's planning scene on /collision_object.",
     "autostart": "false: start as an unconfigured managed node and wait for lifecycle transitions.",
 }
