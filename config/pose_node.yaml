@@ -81,14 +81,18 @@
     sync_queue_size: 10
     # Subscribe with reliable QoS instead of the sensor-data (best effort) profile.
     reliable_qos: false
-    # Publish /megapose/overlay, the input image with the estimated objects drawn.
+    # Which camera_info matrix describes the image: auto (p, the rectified camera, when the distortion d
+    # is non-zero: the image must then be the rectified one, e.g. image_rect; else k) | k | p.
+    intrinsics: "auto"
+    # Publish ~/overlay, the input image with the estimated objects drawn.
     publish_overlay: false
     # Publish each object as a TF frame on /tf: parent = the image's frame_id, stamp = the image stamp,
     # child = <tf_prefix><label> (further instances of a label: <tf_prefix><label>_2, _3, ... stable while
     # tracked).
     publish_tf: true
-    # Prefix of the objects' TF child frames.
-    tf_prefix: "megapose/"
+    # Prefix of the objects' TF child frames. Default: the node's namespace and name and a slash, e.g.
+    # megapose/ (no namespace) or cam1/megapose/ (namespace /cam1).
+    # tf_prefix: "megapose/"   (unset = <namespace>/<node name>/)
     # Torch CPU threads (0 = torch default).
     num_threads: 0
     # Period of the /diagnostics message (s).

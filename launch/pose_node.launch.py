@@ -7,6 +7,9 @@
 
 (the topics above are a RealSense's with depth aligned to colour). Arguments left empty keep the value of
 the params file (default: the installed config/pose_node.yaml, every parameter with its default).
+namespace:=cam1 (or an enclosing PushRosNamespace) moves the node and everything it publishes but /tf and
+/diagnostics: /cam1/megapose/poses, ..., its inputs /cam1/image, ... unless remapped to absolute names,
+and its TF frames cam1/megapose/<label>. use_sim_time:=true for a bag played with --clock; log_level:=debug.
 Written to the ROS 2 Jazzy launch / launch_ros API.
 """
 from launch import LaunchDescription
@@ -30,19 +33,27 @@ PARAMETER_ARGUMENTS = {
     "device": "Torch device: cpu | cuda | cuda:N.",
     "use_depth": "true: also subscribe to depth (needed by model geometric).",
 }
-BOOLEAN_PARAMETERS = ("use_depth",)
+BOOLEAN_PARAMETERS = ("use_depth", "use_sim_time")
+# Node arguments that are not parameters of the pose node itself: name -> (default, description).
+NODE_ARGUMENTS = {
+    "namespace": ("", "Namespace of the node (its outputs become /<namespace>/megapose/...)."),
+    "use_sim_time": ("", "true: stamp with the /clock time (a bag played with --clock); empty = params file."),
+    "log_level": ("info", "Log level of the node: debug | info | warn | error."),
+}
 
 
 def _node(context):
     overrides = {}
-    for name in PARAMETER_ARGUMENTS:
+    for name in (*PARAMETER_ARGUMENTS, "use_sim_time"):
         value = LaunchConfiguration(name).perform(context)
         if value != "":
             overrides[name] = value.lower() == "true" if name in BOOLEAN_PARAMETERS else value
     remappings = [(topic, LaunchConfiguration(topic).perform(context)) for topic in TOPICS]
     return [Node(package="megapose_ros", executable="pose_node", name="megapose", output="screen",
+                 namespace=LaunchConfiguration("namespace").perform(context),
                  parameters=[LaunchConfiguration("params_file").perform(context), overrides],
-                 remappings=remappings)]
+                 remappings=remappings,
+                 arguments=["--ros-args", "--log-level", LaunchConfiguration("log_level").perform(context)])]
 
 
 def generate_launch_description() -> LaunchDescription:
@@ -54,4 +65,6 @@ def generate_launch_description() -> LaunchDescription:
                   for topic, default in TOPICS.items()]
     arguments += [DeclareLaunchArgument(name, default_value="", description=description)
                   for name, description in PARAMETER_ARGUMENTS.items()]
+    arguments += [DeclareLaunchArgument(name, default_value=default, description=description)
+                  for name, (default, description) in NODE_ARGUMENTS.items()]
     return LaunchDescription(arguments + [OpaqueFunction(function=_node)])

@@ -4,9 +4,9 @@ integration tests.
 
 - `PoseNodeProcess`: the installed `pose_node` executable (or `python -m megapose_ros.pose_node`) with
   parameters, its log in a file, RSS from /proc, a SIGINT stop that reports the exit code and time.
-- `PoseNodeClient`: publishers of image / camera_info / detections (/ depth), subscribers of
-  /megapose/detections, /megapose/poses, /diagnostics (and /megapose/overlay), the ~/reset client, all in
-  a private rclpy context spun by a background thread.
+- `PoseNodeClient`: publishers of image / camera_info / detections (/ depth), subscribers of the node's
+  ~/detections, ~/poses (/megapose/... without a namespace), /diagnostics (and ~/overlay), the ~/reset
+  client, all in a private rclpy context spun by a background thread.
 
 Every process gets loopback-only discovery and an explicit domain id (`ros_process_env`), and, with Fast
 DDS (the default RMW) and no profile of the user's, `FASTDDS_PROFILE`: shared-memory transport with 16 MiB
@@ -115,10 +115,28 @@ def installed_pose_node() -> str | None:
     try:
         from ament_index_python.packages import get_package_prefix
         prefix = get_package_prefix("megapose_ros")
-    except (ImportError, LookupError, ValueError):  # PackageNotFoundError is a KeyError
-        return None
+    except (ImportError, LookupError, ValueError, OSError):  # PackageNotFoundError is a KeyError; OSError:
+        return None                                          # AMENT_PREFIX_PATH not set
     exe = Path(prefix) / "lib" / "megapose_ros" / "pose_node"
     return str(exe) if os.access(exe, os.X_OK) else None
+
+
+def environment_problem() -> str | None:
+    """One line saying what to source when this process lacks the package's ROS environment (the
+    installed pose node or the vision_msgs messages not found, e.g. in a new shell), else None."""
+    missing = []
+    if installed_pose_node() is None:
+        missing.append("the installed pose_node (AMENT_PREFIX_PATH)")
+    try:
+        import vision_msgs.msg  # noqa: F401
+    except ImportError:
+        missing.append("vision_msgs")
+    if not missing:
+        return None
+    env_sh = Path(__file__).resolve().parents[1] / "scripts" / "env.sh"
+    where = (f"source {env_sh}" if env_sh.is_file()
+             else "source your ROS workspace (source /opt/ros/jazzy/setup.bash && source install/setup.bash)")
+    return f"{' and '.join(missing)} not found: the ROS environment is not set; run `{where}` first"
 
 
 def param_text(value: Any) -> str:
@@ -132,15 +150,19 @@ def param_text(value: Any) -> str:
     return str(value)
 
 
-def pose_node_command(params: Mapping[str, Any], executable: str | Sequence[str] | None = None) -> list[str]:
-    """argv of the pose node with `params` (None values are left out). `executable`: a path or argv
-    prefix; default the installed executable, else `python -m megapose_ros.pose_node`."""
+def pose_node_command(params: Mapping[str, Any], executable: str | Sequence[str] | None = None,
+                      namespace: str = "") -> list[str]:
+    """argv of the pose node with `params` (None values are left out), in `namespace` (e.g. "/cam1"; ""
+    for none). `executable`: a path or argv prefix; default the installed executable, else
+    `python -m megapose_ros.pose_node`."""
     if executable is None:
         exe = installed_pose_node()
         cmd = [exe] if exe else [sys.executable, "-m", "megapose_ros.pose_node"]
     else:
         cmd = [executable] if isinstance(executable, (str, os.PathLike)) else list(executable)
     cmd = [str(c) for c in cmd] + ["--ros-args"]
+    if namespace:
+        cmd += ["-r", f"__ns:=/{namespace.strip('/')}"]
     for name, value in params.items():
         if value is not None:
             cmd += ["-p", f"{name}:={param_text(value)}"]
@@ -151,8 +173,8 @@ class PoseNodeProcess:
     """The pose node as a child process; stdout and stderr go to `log_path` (a temporary file by default)."""
 
     def __init__(self, params: Mapping[str, Any], env: Mapping[str, str], executable=None,
-                 log_path: str | Path | None = None, cwd: str | Path | None = None):
-        self.command = pose_node_command(params, executable)
+                 log_path: str | Path | None = None, cwd: str | Path | None = None, namespace: str = ""):
+        self.command = pose_node_command(params, executable, namespace)
         if log_path is None:
             fd, log_path = tempfile.mkstemp(prefix="megapose_node_", suffix=".log")
             os.close(fd)
@@ -280,7 +302,9 @@ class PoseNodeClient:
     Args:
         domain_id: the ROS domain of the node (loopback discovery is forced in this process's environment).
         reliable: publish with reliable QoS (the node then needs reliable_qos:=true); else best effort.
-        use_depth: also publish depth. overlay: also subscribe to /megapose/overlay.
+        use_depth: also publish depth. overlay: also subscribe to the node's ~/overlay.
+        namespace: of this client's node and of the pose node (its inputs and outputs are then
+            /<namespace>/image, ..., /<namespace>/megapose/poses, ...; "" for none).
         local_transport: use the shared-memory Fast DDS profile (`configure_this_process`); it only takes
             effect if this process has not created a ROS participant before.
     """
@@ -307,6 +331,8 @@ class PoseNodeClient:
         self.diagnostics_level = -1
         self.diagnostics_message = ""
         self.n_diagnostics = 0
+        # Fully qualified name of the pose node: /megapose, or /<namespace>/megapose.
+        self.pose_node_name = "/" + "/".join(p for p in (namespace.strip("/"), NODE_NAME) if p)
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=int(domain_id))
         try:
@@ -316,12 +342,13 @@ class PoseNodeClient:
             types = {"image": Image, "camera_info": CameraInfo, "detections": Detection2DArray, "depth": Image}
             streams = ["image", "camera_info", "detections"] + (["depth"] if use_depth else [])
             self.publishers = {s: self.node.create_publisher(types[s], s, qos) for s in streams}
-            self.node.create_subscription(Detection3DArray, f"/{NODE_NAME}/detections", self._on_det3d, 100)
-            self.node.create_subscription(PoseStamped, f"/{NODE_NAME}/poses", self._on_pose, 200)
+            target = self.pose_node_name
+            self.node.create_subscription(Detection3DArray, f"{target}/detections", self._on_det3d, 100)
+            self.node.create_subscription(PoseStamped, f"{target}/poses", self._on_pose, 200)
             self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
             if overlay:
-                self.node.create_subscription(Image, f"/{NODE_NAME}/overlay", self._on_overlay, qos_profile_sensor_data)
-            self._reset = self.node.create_client(Trigger, f"/{NODE_NAME}/reset")
+                self.node.create_subscription(Image, f"{target}/overlay", self._on_overlay, qos_profile_sensor_data)
+            self._reset = self.node.create_client(Trigger, f"{target}/reset")
             self._trigger = Trigger
             self._executor = SingleThreadedExecutor(context=self.context)
             self._executor.add_node(self.node)
@@ -362,7 +389,7 @@ class PoseNodeClient:
 
     def _on_diag(self, msg) -> None:
         for status in msg.status:
-            if status.name.startswith(f"{NODE_NAME}:"):
+            if status.name.startswith(f"{self.pose_node_name.lstrip('/')}:"):
                 with self._cond:
                     self.diagnostics = {kv.key: kv.value for kv in status.values}
                     self.diagnostics_level = int.from_bytes(status.level, "little")
@@ -424,7 +451,7 @@ class PoseNodeClient:
         return msgs
 
     def reset(self, timeout_s: float = 10.0) -> bool:
-        """Call /megapose/reset; True when the node answered with success."""
+        """Call the node's ~/reset; True when the node answered with success."""
         if not self._reset.wait_for_service(timeout_sec=timeout_s):
             return False
         future = self._reset.call_async(self._trigger.Request())

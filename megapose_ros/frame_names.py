@@ -10,6 +10,12 @@ from __future__ import annotations
 from typing import Sequence
 
 
+def node_frame_prefix(namespace: str, node_name: str) -> str:
+    """Default TF prefix of a node: its namespace and name without the leading slash, and a slash:
+    ("/", "megapose") -> "megapose/", ("/cam1", "megapose") -> "cam1/megapose/"."""
+    return "/".join(p for p in (*namespace.strip("/").split("/"), node_name) if p) + "/"
+
+
 class InstanceFrameNames:
     """Assigns child-frame names to (track id, label) pairs, frame after frame."""
 

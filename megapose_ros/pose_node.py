@@ -3,12 +3,13 @@
 Subscribes (relative names, remappable): image (sensor_msgs/Image), camera_info (sensor_msgs/CameraInfo),
 detections (vision_msgs/Detection2DArray), depth (sensor_msgs/Image, only with use_depth). The streams are
 matched by header stamp; a single worker thread processes the newest complete set (older ones are dropped
-and counted) and publishes, each with the header of the input image:
-  /megapose/poses       geometry_msgs/PoseStamped, one per object per processed frame
-  /megapose/detections  vision_msgs/Detection3DArray
-  /megapose/markers     visualization_msgs/MarkerArray
-  /megapose/overlay     sensor_msgs/Image (with publish_overlay)
-  /tf                   tf2_msgs/TFMessage, a frame per object (with publish_tf; see frame_names)
+and counted) and publishes, each with the header of the input image, on node-relative names (the default
+node name `megapose` without a namespace gives /megapose/poses; in namespace /cam1, /cam1/megapose/poses):
+  ~/poses       geometry_msgs/PoseStamped, one per object per processed frame
+  ~/detections  vision_msgs/Detection3DArray
+  ~/markers     visualization_msgs/MarkerArray
+  ~/overlay     sensor_msgs/Image (with publish_overlay)
+  /tf           tf2_msgs/TFMessage, a frame per object (with publish_tf; see frame_names)
 and /diagnostics (diagnostic_msgs/DiagnosticArray) every second. Service ~/reset (std_srvs/Trigger)
 forgets the tracks. Bad input never stops the node: the frame is skipped, a throttled warning names the
 problem and the diagnostics count it.
@@ -51,11 +52,12 @@ from visualization_msgs.msg import MarkerArray
 from megapose_core.geometry.camera import image_geometry_problem
 from megapose_core.openmp_env import prefer_short_openmp_spin
 from megapose_ros.flow import HeapTrimmer, KeyedThrottle, LatestSlot, RateMeter, StaleFrameGate
-from megapose_ros.frame_names import InstanceFrameNames
+from megapose_ros.frame_names import InstanceFrameNames, node_frame_prefix
 from megapose_ros.overlay import draw_overlay
 from megapose_ros.time_sync import ApproximateTimeSync, stamp_ns
 from megapose_ros.tracking import PoseTracker
-from msg_adapters.camera_info import camera_info_has_distortion, camera_info_to_K
+from msg_adapters.camera_info import INTRINSICS_SOURCES, camera_info_has_distortion, camera_info_intrinsics
+from msg_adapters.depth_checks import depth_problems
 from msg_adapters.detections import detections_to_boxes_checked
 from msg_adapters.diagnostics import make_diagnostic_array
 from msg_adapters.image import depth_to_numpy, image_to_numpy, numpy_to_image
@@ -127,16 +129,24 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "sync_tolerance_s": (0.01, "Largest stamp difference (s) between the image and the other streams of a set."),
     "sync_queue_size": (10, "Messages kept per stream while waiting for a complete set."),
     "reliable_qos": (False, "Subscribe with reliable QoS instead of the sensor-data (best effort) profile."),
-    "publish_overlay": (False, "Publish /megapose/overlay, the input image with the estimated objects drawn."),
+    "intrinsics": ("auto", "Which camera_info matrix describes the image: auto (p, the rectified camera, when "
+                   "the distortion d is non-zero: the image must then be the rectified one, e.g. image_rect; "
+                   "else k) | k | p."),
+    "publish_overlay": (False, "Publish ~/overlay, the input image with the estimated objects drawn."),
     "publish_tf": (True, "Publish each object as a TF frame on /tf: parent = the image's frame_id, stamp = the image "
                    "stamp, child = <tf_prefix><label> (further instances of a label: <tf_prefix><label>_2, _3, "
                    "... stable while tracked)."),
-    "tf_prefix": ("megapose/", "Prefix of the objects' TF child frames."),
+    "tf_prefix": ("megapose/", "Prefix of the objects' TF child frames. Default: the node's namespace and name "
+                  "and a slash, e.g. megapose/ (no namespace) or cam1/megapose/ (namespace /cam1)."),
     "num_threads": (0, "Torch CPU threads (0 = torch default)."),
     "diagnostics_period_s": (1.0, "Period of the /diagnostics message (s)."),
     "warn_throttle_s": (5.0, "At most one warning per problem kind per this many seconds."),
 }
 
+
+# Parameters whose default follows the node's namespace and name (PARAMETERS gives it for the default node
+# name without a namespace): the params file leaves them unset.
+NAMESPACED_DEFAULTS = ("tf_prefix",)
 
 # Parameters that `ros2 param set` may change while the node runs (validated by _on_set_parameters); the
 # others are read once at start and refused at run time.
@@ -154,6 +164,8 @@ class PoseNode(Node):
     def __init__(self, **node_kwargs):
         super().__init__(NODE_NAME, **node_kwargs)
         for name, (default, description) in PARAMETERS.items():
+            if name == "tf_prefix":
+                default = node_frame_prefix(self.get_namespace(), self.get_name())
             live = name in LIVE_PARAMETERS
             self.declare_parameter(name, default, ParameterDescriptor(
                 description=description + ("" if live else " (read at start: changing it needs a restart)")))
@@ -201,9 +213,9 @@ class PoseNode(Node):
         self._subs = [self.create_subscription(types[s], s, partial(self._on_message, s), qos) for s in streams]
 
         # Outputs.
-        self._pub_pose = self.create_publisher(PoseStamped, "/megapose/poses", 10)
-        self._pub_det = self.create_publisher(Detection3DArray, "/megapose/detections", 10)
-        self._pub_markers = self.create_publisher(MarkerArray, "/megapose/markers", 10)
+        self._pub_pose = self.create_publisher(PoseStamped, "~/poses", 10)
+        self._pub_det = self.create_publisher(Detection3DArray, "~/detections", 10)
+        self._pub_markers = self.create_publisher(MarkerArray, "~/markers", 10)
         self._pub_overlay = None   # created when publish_overlay is (or becomes) true
         self._pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         # /tf as tf2_ros' TransformBroadcaster publishes it (reliable, depth 100).
@@ -211,6 +223,8 @@ class PoseNode(Node):
         self._frame_names = InstanceFrameNames(self.cfg["tf_prefix"])
         self._marker_ids: set[int] = set()
         self._distortion_warned = False
+        self._intrinsics_used = ""   # of the last camera_info: k | p (diagnostics)
+        self._unmatched_seen: Counter = Counter()   # sync.stats.unmatched already reported
         self._mesh_resources: dict = {}
 
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -254,6 +268,8 @@ class PoseNode(Node):
              f"so3_grid_size must be one of {SO3_GRID_SIZES}, got {cfg['so3_grid_size']}"),
             (cfg["n_pose_hypotheses"] >= 0, "n_pose_hypotheses must be >= 0 (0 = the model's default)"),
             (cfg["dtype"] in ("auto", "fp32", "bf16"), f"dtype must be auto, fp32 or bf16, got {cfg['dtype']!r}"),
+            (cfg["intrinsics"] in INTRINSICS_SOURCES,
+             f"intrinsics must be one of {', '.join(INTRINSICS_SOURCES)}, got {cfg['intrinsics']!r}"),
             (cfg["n_refiner_iterations"] >= 0, "n_refiner_iterations must be >= 0"),
             (cfg["track_refiner_iterations"] >= 0, "track_refiner_iterations must be >= 0"),
             (cfg["lost_after_frames"] >= 1, "lost_after_frames must be >= 1"),
@@ -325,9 +341,23 @@ class PoseNode(Node):
         except Exception as e:  # e.g. a message without a header stamp
             self._problem("sync", f"{stream}: {type(e).__name__}: {e}")
             return
+        self._report_unmatched()
         if match is not None:
             # A frame with detections is not replaced by a newer one without while it waits for the worker.
             self._slot.put(match, priority=int("detections" in match))
+
+    def _report_unmatched(self) -> None:
+        """Name the stream whose stamps match no image (sync.stats.unmatched grew): problems_<stream>_stamp."""
+        stats = self._sync.stats
+        for stream, n in list(stats.unmatched.items()):
+            if n > self._unmatched_seen[stream]:
+                self._unmatched_seen[stream] = n
+                offset = stats.nearest_offset_s.get(stream)
+                self._problem(f"{stream}_stamp", (
+                    f"images dropped: no {stream} message stamped within sync_tolerance_s "
+                    f"({self.cfg['sync_tolerance_s']} s) of them ("
+                    + (f"nearest {stream} stamp {offset:+.3f} s off" if offset is not None else f"no {stream} queued")
+                    + f"); the {stream} stream must carry the stamp of the image it belongs to"))
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         self._reset_requested.set()
@@ -445,13 +475,16 @@ class PoseNode(Node):
         except ValueError as e:
             return self._problem("image", str(e))
         try:
-            K, (h, w) = camera_info_to_K(frame["camera_info"])
+            K, (h, w), self._intrinsics_used = camera_info_intrinsics(frame["camera_info"], self.cfg["intrinsics"])
         except ValueError as e:
             return self._problem("camera_info", str(e))
-        if not self._distortion_warned and camera_info_has_distortion(frame["camera_info"]):
+        if (self._intrinsics_used == "k" and not self._distortion_warned
+                and camera_info_has_distortion(frame["camera_info"])):
+            # Only with intrinsics:=k: by default a distorted camera's image is taken as rectified (p).
             self._distortion_warned = True
-            self.get_logger().warning("camera_info has non-zero distortion: MegaPose expects an undistorted image, "
-                                      "subscribe to the rectified stream (image_rect)")
+            self.get_logger().warning("camera_info has non-zero distortion but intrinsics:=k: MegaPose expects an "
+                                      "undistorted image; subscribe to the rectified stream (image_rect) and leave "
+                                      "intrinsics at auto (or p)")
         if rgb.shape[:2] != (h, w):
             return self._problem("size_mismatch", f"image is {rgb.shape[1]}x{rgb.shape[0]} but camera_info is {w}x{h}")
         # No pose, for new or tracked objects, from an image that cannot hold them: the tracks wait.
@@ -467,8 +500,12 @@ class PoseNode(Node):
             if depth.shape != (h, w):
                 return self._problem("size_mismatch",
                                      f"depth is {depth.shape[1]}x{depth.shape[0]} but image is {w}x{h}")
-            if not (depth > 0).any():
-                return self._problem("depth", "depth image has no valid (finite, > 0) pixel")
+            unusable = False
+            for problem in depth_problems(frame["depth"], depth, frame["image"].header.frame_id):
+                self._problem(problem.kind, problem.text)
+                unusable |= problem.unusable
+            if unusable:
+                return None
         if "detections" not in frame:  # mode track: no detections in time, track the objects we have
             return rgb, K, None, depth
         boxes, rejected = detections_to_boxes_checked(frame["detections"], (h, w))
@@ -516,7 +553,8 @@ class PoseNode(Node):
         self._output_rate.tick()
 
     def _publish(self, header, tracks, rgb, K) -> None:
-        objects = [ObjectPose(t.label, t.TCO, t.score, self._tracker.extents(t.label), t.track_id) for t in tracks]
+        objects = [ObjectPose(t.label, t.TCO, t.score, self._tracker.extents(t.label), t.track_id,
+                              self._tracker.box_center(t.label)) for t in tracks]
         try:
             for obj in objects:
                 self._pub_pose.publish(pose_to_msg(obj.TCO, header))
@@ -525,11 +563,14 @@ class PoseNode(Node):
             self._pub_markers.publish(markers)
             if self.cfg["publish_tf"]:
                 names = self._frame_names.names([(o.object_id, o.label) for o in objects])
-                if objects:
+                if objects and not header.frame_id:   # tf2 rejects a transform without a parent frame
+                    self._problem("tf_frame", "the image has an empty header.frame_id: no TF published (set the "
+                                  "camera driver's frame id)")
+                elif objects:
                     self._pub_tf.publish(poses_to_tf_message(objects, header, names))
             if self.cfg["publish_overlay"]:
                 if self._pub_overlay is None:
-                    self._pub_overlay = self.create_publisher(Image, "/megapose/overlay", qos_profile_sensor_data)
+                    self._pub_overlay = self.create_publisher(Image, "~/overlay", qos_profile_sensor_data)
                 image = draw_overlay(rgb, K, [(o.label, o.TCO, o.extents, o.score) for o in objects])
                 self._pub_overlay.publish(numpy_to_image(image, "rgb8", header))
         except Exception as e:  # e.g. a non-rigid pose, or publishing during shutdown
@@ -549,6 +590,7 @@ class PoseNode(Node):
                 "model_requested": self.cfg["model"],
                 "model_note": self._model_note,
                 "device": self.cfg["device"],
+                "intrinsics": self._intrinsics_used or self.cfg["intrinsics"],
                 "input_rate_hz": self._image_rate.rate(),
                 "output_rate_hz": self._output_rate.rate(),
                 "latency_s": self._latency_s,
@@ -586,11 +628,12 @@ class PoseNode(Node):
         elif recent_error:
             level, message = "warn", self._last_error
         elif values["input_rate_hz"] > 0 and values["output_rate_hz"] == 0:
-            level, message = "warn", ("images arrive but no frame was processed lately: the stamps of image, "
-                                      "camera_info and detections must agree within sync_tolerance_s")
+            level, message = "warn", ("images arrive but no frame was processed lately: the stamps of "
+                                      + ", ".join(["image"] + [s for s in self._sync.streams[1:]])
+                                      + " must agree within sync_tolerance_s")
         else:
             level, message = "ok", f"{values['output_rate_hz']:.1f} Hz, {self._n_objects} objects"
-        return {"name": f"{self.get_name()}: pose estimation", "hardware_id": str(self.cfg["device"]),
+        return {"name": f"{self.get_fully_qualified_name().lstrip('/')}: pose estimation", "hardware_id": str(self.cfg["device"]),
                 "level": level, "message": message, "values": values}
 
     def _publish_diagnostics(self) -> None:

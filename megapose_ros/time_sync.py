@@ -41,12 +41,17 @@ def stamp_ns(msg: Any) -> int:
 class SyncStats:
     """Counters since creation. matched: sets emitted, partial: those emitted without an optional stream;
     dropped: stream -> messages dropped; reasons: reason -> messages dropped ("superseded", "late",
-    "overflow", "duplicate")."""
+    "overflow", "duplicate"); unmatched: stream -> pivot messages dropped by overflow that had no message of
+    that stream within the tolerance, nor had any queued one (the stream at fault when no set completes); nearest_offset_s: stream ->
+    for the last of those, the smallest stamp offset (s) between that stream's queued messages and the queued
+    pivot messages, None if none is queued."""
     received: Counter = field(default_factory=Counter)
     matched: int = 0
     partial: int = 0
     dropped: Counter = field(default_factory=Counter)
     reasons: Counter = field(default_factory=Counter)
+    unmatched: Counter = field(default_factory=Counter)
+    nearest_offset_s: dict = field(default_factory=dict)
 
     def total_dropped(self) -> int:
         return sum(self.dropped.values())
@@ -129,9 +134,24 @@ class ApproximateTimeSync:
             else:
                 q.insert(i, (t, msg, self._clock()))
             if len(q) > self.queue_size:
+                if stream == self.streams[0]:
+                    self._count_unmatched(q[0][0])
                 del q[0]
                 self._drop(stream, 1, "overflow")
             return self._match()
+
+    def _count_unmatched(self, t: int) -> None:
+        """A pivot message stamped t leaves by overflow: count the required streams that have no message for
+        it nor for any queued pivot message (a stream that matches a later one only lost its old messages
+        to overflow too)."""
+        pivots = [t] + [e[0] for e in self._queues[self.streams[0]]]
+        for s in self.streams[1:]:
+            if s in self.optional or any(self._nearest(s, p) is not None for p in pivots):
+                continue
+            self.stats.unmatched[s] += 1
+            q = self._queues[s]
+            self.stats.nearest_offset_s[s] = (min((e[0] - p for e in q for p in pivots), key=abs) / NS_PER_S
+                                              if q else None)
 
     def poll(self) -> dict[str, Any] | None:
         """The newest complete set that the wall-clock timeout now allows (None when off or none)."""

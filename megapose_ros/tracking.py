@@ -11,7 +11,9 @@ Per frame, given the 2D detections (label, box, score):
     or after lost_after_frames frames in a row without a detection;
   * a detection that no track claims starts a new track (full estimate); with max_new_objects_per_frame > 0, at
     most that many per frame (the best-scored first), the others waiting for the next frames, so the
-    first pose comes after one estimate and the objects already found are tracked meanwhile.
+    first pose comes after one estimate and the objects already found are tracked meanwhile. A new
+    detection whose estimate failed backs off (not retried for 1, 2, 4, ... frames, then after the
+    others; see detection_backoff), so that it cannot starve the other objects.
   A frame without any detector output (`detections=None`: the detector is slower than the camera) only
   refines the live tracks: a track is dropped when its score < score_threshold, and its count of frames
   without a detection is left as it is (the detector said nothing about it).
@@ -20,8 +22,8 @@ Per frame, given the 2D detections (label, box, score):
 The estimator is any object with `labels`, `mesh_extents(label)`, `estimate(rgb, K, detections, depth,
 n_refiner_iterations)` and `track(rgb, K, previous, depth, n_refiner_iterations)`, each returning one result
 per input, in order, with .TCO, .score, .error and (track) .box, the image box of the refined pose (see
-megapose_core.inference.estimator). Without that box, the box of the object's extents, taken as centred
-on the object origin, is projected instead.
+megapose_core.inference.estimator). Without that box, the mesh's bounding box (`mesh_aabb(label)` [2, 3]
+when the estimator has it, else its extents centred on the object origin) is projected instead.
 """
 from __future__ import annotations
 
@@ -31,6 +33,8 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
+
+from megapose_ros.detection_backoff import DetectionBackoff
 
 Box = tuple[float, float, float, float]  # x1, y1, x2, y2 in pixels
 MODES = ("estimate", "track")
@@ -79,13 +83,15 @@ def box_iou(a: Box | None, b: Box | None) -> float:
     return inter / union if union > 0 else 0.0
 
 
-def projected_box(K: np.ndarray, TCO: np.ndarray, extents: np.ndarray) -> Box | None:
+def projected_box(K: np.ndarray, TCO: np.ndarray, extents: np.ndarray, center: np.ndarray | None = None
+                  ) -> Box | None:
     """Pixel box (x1, y1, x2, y2) enclosing the projection of the object's box (extents [3] metres, centred
-    on the object origin) seen with intrinsics K [3, 3] from pose TCO [4, 4]; None if a corner is not in
-    front of the camera (z <= 1 mm)."""
+    on `center` [3] of the object frame, default the origin) seen with intrinsics K [3, 3] from pose TCO
+    [4, 4]; None if a corner is not in front of the camera (z <= 1 mm)."""
     half = np.asarray(extents, dtype=np.float64).reshape(3) / 2
     signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
-    pts = (signs * half) @ TCO[:3, :3].T + TCO[:3, 3]
+    corners = signs * half + (0.0 if center is None else np.asarray(center, dtype=np.float64).reshape(3))
+    pts = corners @ TCO[:3, :3].T + TCO[:3, 3]
     if np.any(pts[:, 2] <= 1e-3):
         return None
     uv = pts @ np.asarray(K, dtype=np.float64).T
@@ -155,10 +161,13 @@ class PoseTracker:
         self.tracks: list[Track] = []
         self._next_id = 1
         self._extents: dict[str, np.ndarray] = {}
+        self._box_centers: dict[str, np.ndarray] = {}
+        self.backoff = DetectionBackoff(box_iou)
 
     def reset(self) -> None:
-        """Forget every track (ids keep increasing, so old ids are never reused)."""
+        """Forget every track and failed detection (ids keep increasing, so old ids are never reused)."""
         self.tracks = []
+        self.backoff.reset()
 
     def extents(self, label: str) -> np.ndarray:
         """Mesh extents [3] metres of `label` (cached)."""
@@ -166,9 +175,21 @@ class PoseTracker:
             self._extents[label] = np.asarray(self.estimator.mesh_extents(label), dtype=np.float64).reshape(3)
         return self._extents[label]
 
+    def box_center(self, label: str) -> np.ndarray:
+        """Centre [3] metres of the mesh's axis-aligned bounding box in the object frame (the estimator's
+        `mesh_aabb`; the origin when it has none), cached."""
+        if label not in self._box_centers:
+            aabb = getattr(self.estimator, "mesh_aabb", None)
+            self._box_centers[label] = (np.asarray(aabb(label), dtype=np.float64).reshape(2, 3).mean(0)
+                                        if aabb is not None else np.zeros(3))
+        return self._box_centers[label]
+
+    def _projected_box(self, K: np.ndarray, label: str, TCO: np.ndarray) -> Box | None:
+        return projected_box(K, TCO, self.extents(label), self.box_center(label))
+
     def _pose_box(self, K: np.ndarray, label: str, TCO: np.ndarray, result: Any = None) -> Box | None:
         box = getattr(result, "box", None)
-        return tuple(box) if box is not None else projected_box(K, TCO, self.extents(label))
+        return tuple(box) if box is not None else self._projected_box(K, label, TCO)
 
     def _new_id(self) -> int:
         self._next_id += 1
@@ -253,12 +274,17 @@ class PoseTracker:
                                     frames_without_detection=missed, source="track"))
                 out.events["tracked"] += 1
         new = [dets[di] for di in unpaired]
-        if self.mode == "track" and self.max_new_objects_per_frame > 0 and len(new) > self.max_new_objects_per_frame:
-            # A first pose soon rather than all at once: the best-scored new objects now, the others on the
-            # next frames, while the objects found so far are tracked.
-            new.sort(key=lambda d: -(d.score if d.score is not None else 1.0))
-            out.waiting = len(new) - self.max_new_objects_per_frame
-            new = new[:self.max_new_objects_per_frame]
+        if self.mode == "track" and not no_detector_output:
+            # Detections that failed lately wait (back off) and then come last: they cannot starve the others.
+            self.backoff.next_frame()
+            new, held = self.backoff.order(new)
+            out.events["new_backed_off"] += held
+            if self.max_new_objects_per_frame > 0 and len(new) > self.max_new_objects_per_frame:
+                # A first pose soon rather than all at once: the best-scored new objects now, the others on
+                # the next frames, while the objects found so far are tracked.
+                out.waiting = len(new) - self.max_new_objects_per_frame
+                new = new[:self.max_new_objects_per_frame]
+            out.waiting += held
         to_estimate += [(None, d) for d in new]
 
         if to_estimate:
@@ -268,6 +294,8 @@ class PoseTracker:
                 depth=depth, n_refiner_iterations=self.n_refiner_iterations), len(to_estimate), "estimate")
             out.timings["estimate_s"] = time.perf_counter() - t0
             for (track, det), res in zip(to_estimate, results):
+                if track is None and self.mode == "track":
+                    self.backoff.record(det, res.error is None)
                 if res.error is not None:
                     who = f"track {track.track_id}" if track is not None else "new object"
                     out.problems.append(f"{who} ({det.label}): estimate failed: {res.error}")
@@ -278,7 +306,7 @@ class PoseTracker:
                     out.events["new"] += 1
                 TCO = np.asarray(res.TCO, dtype=np.float64)
                 kept.append(replace(track, TCO=TCO, score=float(res.score), det_box=tuple(det.box),
-                                    pose_box=projected_box(K, TCO, self.extents(det.label)),
+                                    pose_box=self._projected_box(K, det.label, TCO),
                                     frames_without_detection=0, source="estimate"))
 
         self.tracks = sorted(kept, key=lambda t: t.track_id)

@@ -16,10 +16,20 @@ class BoxDetection(NamedTuple):
     score: float | None
 
 
+def best_hypothesis(results):
+    """The ObjectHypothesisWithPose of highest finite `hypothesis.score` in `results` (the first of equal
+    ones; the first one when no score is finite). `results` must not be empty."""
+    def key(i):
+        score = float(results[i].hypothesis.score)
+        return (score if math.isfinite(score) else -math.inf, -i)
+    return results[max(range(len(results)), key=key)]
+
+
 def detection_to_box(det: Detection2D, image_size: tuple[int, int] | None = None) -> BoxDetection:
     """Detection2D -> BoxDetection.
 
-    The label and score are those of `results[0]` (the detector's best hypothesis). A rotated box
+    The label and score are those of the hypothesis of highest score (vision_msgs does not order `results`;
+    a NaN score counts as lowest, so with no finite score the first hypothesis is taken). A rotated box
     (`bbox.center.theta` != 0) is replaced by the axis-aligned box that encloses it. With `image_size`
     (H, W) the box is clipped to the image [0, W] x [0, H].
 
@@ -29,7 +39,7 @@ def detection_to_box(det: Detection2D, image_size: tuple[int, int] | None = None
     """
     if len(det.results) == 0:
         raise ValueError("detection has no class hypothesis (results is empty)")
-    hyp = det.results[0].hypothesis
+    hyp = best_hypothesis(det.results).hypothesis
     label = str(hyp.class_id)
     if not label:
         raise ValueError("detection has an empty class_id")

@@ -9,7 +9,7 @@ import numpy as np
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
-from msg_adapters.poses import ObjectPose, pose_to_pose_msg
+from msg_adapters.poses import ObjectPose, box_pose, pose_to_pose_msg
 
 DEFAULT_CUBE_SIZE_M = 0.02
 
@@ -38,8 +38,8 @@ def poses_to_marker_array(objects: Sequence[ObjectPose], header: Header, previou
     """Objects -> (MarkerArray, ids now shown). Pass the returned ids as `previous_ids` next time.
 
     One marker per object, id = object_id, namespace `ns`, frame and stamp of `header`: a MESH_RESOURCE
-    when `mesh_resources` has the label, else a CUBE of the object's extents (2 cm when unknown) centred
-    on the object pose. Objects shown before but absent now get a DELETE; when no object is left, a
+    at the object pose when `mesh_resources` has the label, else a CUBE of the object's extents (2 cm when
+    unknown) at the centre of its bounding box (`box_pose`). Objects shown before but absent now get a DELETE; when no object is left, a
     single DELETEALL (for `ns`) replaces the DELETEs.
 
     Raises:
@@ -58,9 +58,10 @@ def poses_to_marker_array(objects: Sequence[ObjectPose], header: Header, previou
         out.markers.append(_delete(header, ns, marker_id, Marker.DELETE))
     meshes = mesh_resources or {}
     for obj in objects:
-        m = Marker(header=header, ns=ns, id=int(obj.object_id), action=Marker.ADD, pose=pose_to_pose_msg(obj.TCO),
-                   color=label_color(obj.label, alpha), text=obj.label)
         mesh = meshes.get(obj.label)
+        m = Marker(header=header, ns=ns, id=int(obj.object_id), action=Marker.ADD,
+                   pose=pose_to_pose_msg(obj.TCO if mesh is not None else box_pose(obj)),
+                   color=label_color(obj.label, alpha), text=obj.label)
         if mesh is not None:
             m.type = Marker.MESH_RESOURCE
             m.mesh_resource = mesh.uri

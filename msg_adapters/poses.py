@@ -13,14 +13,29 @@ class ObjectPose(NamedTuple):
     """One estimated object, as the publishers need it.
 
     label: class id (the mesh label). TCO: [4, 4] float64, camera <- object, metres.
-    score: in [0, 1], or None. extents: [3] metres (size of the mesh's bounding box along the object axes,
-    the box being centred on the object origin), or None. object_id: stable id across frames (a track id).
+    score: in [0, 1], or None. extents: [3] metres (size of the mesh's axis-aligned bounding box along the
+    object axes), or None. object_id: stable id across frames (a track id). box_center: [3] metres, the
+    centre of that box in the object (mesh) frame, or None for the object origin.
     """
     label: str
     TCO: np.ndarray
     score: float | None = None
     extents: np.ndarray | None = None
     object_id: int = 0
+    box_center: np.ndarray | None = None
+
+
+def box_pose(obj: ObjectPose) -> np.ndarray:
+    """[4, 4] camera <- box: the pose of the centre of the object's bounding box (axes of the object), i.e.
+    TCO moved by `box_center` in the object frame (TCO itself when box_center is None).
+
+    Raises:
+        ValueError: TCO not a rigid transform.
+    """
+    T = check_pose(obj.TCO).copy()
+    if obj.box_center is not None:
+        T[:3, 3] += T[:3, :3] @ np.asarray(obj.box_center, dtype=np.float64).reshape(3)
+    return T
 
 
 def check_pose(TCO: np.ndarray) -> np.ndarray:
@@ -88,8 +103,9 @@ def pose_to_msg(TCO: np.ndarray, header: Header) -> PoseStamped:
 def poses_to_detection3d_array(objects: Sequence[ObjectPose], header: Header) -> Detection3DArray:
     """Objects -> vision_msgs/Detection3DArray, one Detection3D per object, all with `header`.
 
-    Each detection has one hypothesis (class_id = label, score, or 0.0 when unknown) carrying the pose, a
-    bbox centred on the object pose with size = extents (zeros when unknown), and id = str(object_id).
+    Each detection has one hypothesis (class_id = label, score, or 0.0 when unknown) carrying the object
+    pose, a bbox whose centre is that of the mesh's bounding box (vision_msgs: the box centre, not the object
+    origin; see `box_pose`) with size = extents (zeros when unknown), and id = str(object_id).
 
     Raises:
         ValueError: a pose that is not a rigid transform.
@@ -102,7 +118,7 @@ def poses_to_detection3d_array(objects: Sequence[ObjectPose], header: Header) ->
         hyp.hypothesis.score = float(obj.score) if obj.score is not None else 0.0
         hyp.pose.pose = pose_to_pose_msg(obj.TCO)
         det.results.append(hyp)
-        det.bbox.center = pose_to_pose_msg(obj.TCO)
+        det.bbox.center = pose_to_pose_msg(box_pose(obj))
         if obj.extents is not None:
             sx, sy, sz = (float(v) for v in np.asarray(obj.extents, dtype=np.float64).reshape(3))
             det.bbox.size.x, det.bbox.size.y, det.bbox.size.z = sx, sy, sz

@@ -6,7 +6,7 @@ from pathlib import Path
 
 from rclpy.parameter import Parameter
 
-from megapose_ros.pose_node import PARAMETERS
+from megapose_ros.pose_node import NAMESPACED_DEFAULTS, PARAMETERS
 
 OUT = Path(__file__).resolve().parents[1] / "config" / "pose_node.yaml"
 
@@ -31,6 +31,8 @@ def main() -> None:
         lines += ["    # " + line for line in textwrap.wrap(description, 100)]
         if default is Parameter.Type.STRING_ARRAY:
             lines.append(f'    # {name}: ["obj_000005", "obj_000008"]   (unset = every mesh of meshes_dir)')
+        elif name in NAMESPACED_DEFAULTS:   # set here, it would no longer follow the namespace
+            lines.append(f"    # {name}: {yaml_value(default)}   (unset = <namespace>/<node name>/)")
         else:
             lines.append(f"    {name}: {yaml_value(default)}")
     OUT.write_text("\n".join(lines) + "\n")

@@ -176,13 +176,15 @@ def test_detection_to_box():
     assert label == "mug"
 
 
-def test_detection_first_hypothesis_and_nan_score():
+def test_detection_best_hypothesis_and_nan_score():
     det = detection(score=math.nan)
+    b = detection_to_box(det)
+    assert b.label == "mug" and b.score is None
     extra = vm.ObjectHypothesisWithPose()
     extra.hypothesis.class_id, extra.hypothesis.score = "other", 0.99
     det.results.append(extra)
-    b = detection_to_box(det)
-    assert b.label == "mug" and b.score is None
+    b = detection_to_box(det)   # the highest score, not results[0] (vision_msgs does not order them)
+    assert b.label == "other" and b.score == pytest.approx(0.99)
 
 
 def test_rotated_box_becomes_enclosing_box():

@@ -20,6 +20,7 @@ import json
 import os
 import random
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -126,11 +127,15 @@ def _lmo_frame(data: str | None):
 def first_pose_phase(args, model: str, use_depth: bool, local: bool) -> dict:
     """Time from the first image of a multi-object real frame to the first pose and to a pose of every
     object (the node estimating new objects a few per frame while tracking the found ones), the frame sent
-    again at ``--rate-hz`` with its boxes. {} without the LM-O data."""
+    again at ``--rate-hz`` with its boxes. Without the LM-O data both are None and ``first_pose_skipped``
+    says why (also on stderr)."""
     from megapose_ros.client import PoseNodeClient, PoseNodeProcess, frame_messages, ros_process_env
     scene = _lmo_frame(args.data)
     if scene is None:
-        return {}
+        reason = ("no LM-O data (data/lmo/test/000002/rgb/000003.png) under --data, $MEGAPOSE_SHARED_DIR or "
+                  "../shared: first_pose_s and all_objects_s not measured")
+        print(f"megapose-bench node: {reason}", file=sys.stderr)
+        return {"first_pose_s": None, "all_objects_s": None, "first_pose_skipped": reason}
     meshes_dir, rgb, depth, K, boxes = scene
     labels = sorted({label for label, _ in boxes})
     domain = (args.domain_id if args.domain_id is not None else random.randint(100, 199)) + 1
@@ -327,4 +332,6 @@ def run(args) -> dict:
     result["node_log"] = str(node.log_path)
     if not args.skip_first_pose:
         result.update(first_pose_phase(args, model, use_depth, local))
+    else:
+        result.update(first_pose_s=None, all_objects_s=None, first_pose_skipped="--skip-first-pose")
     return result

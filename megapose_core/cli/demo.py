@@ -104,7 +104,12 @@ def write_overlays(out: Path, ex, records: list[dict], rgbs: dict[int, np.ndarra
 
 def run(args) -> int:
     from megapose_core.examples import bundled_example
-    from megapose_ros.client import PoseNodeClient, PoseNodeProcess, ros_process_env
+    from megapose_ros.client import PoseNodeClient, PoseNodeProcess, environment_problem, ros_process_env
+
+    problem = environment_problem()
+    if problem:
+        print(f"megapose-demo: {problem}", file=sys.stderr)
+        return 2
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -210,6 +210,10 @@ class PoseEstimator:
         """[3] axis-aligned size of the mesh in metres."""
         return self.mesh_db[label].extents
 
+    def mesh_aabb(self, label: str) -> np.ndarray:
+        """[2, 3] min and max corners of the mesh's axis-aligned bounding box in the object frame (metres)."""
+        return self.mesh_db[label].aabb
+
     # -- inputs ------------------------------------------------------------------------------------
     def _observation(self, rgb: np.ndarray, K: np.ndarray, depth: np.ndarray | None) -> Observation:
         rgb = np.asarray(rgb)

@@ -154,6 +154,10 @@ class GeometricPoseEstimator:
         """[3] axis-aligned size of the mesh in metres."""
         return self.mesh_db[label].extents
 
+    def mesh_aabb(self, label: str) -> np.ndarray:
+        """[2, 3] min and max corners of the mesh's axis-aligned bounding box in the object frame (metres)."""
+        return self.mesh_db[label].aabb
+
     def diameter(self, label: str) -> float:
         """Largest extent of the mesh's bounding box (metres), the scale of the agreement bands."""
         if label not in self._diameters:
