@@ -23,7 +23,7 @@ def depth_problems(msg: Image, depth: np.ndarray, image_frame_id: str) -> list[D
       camera (e.g. a RealSense's aligned_depth_to_color), else the depth is read at the wrong pixels;
     - depth_saturated (unusable): every valid pixel at one and the same value (e.g. all 65535 in 16UC1): a
       saturated or stuck sensor, no depth in it;
-    - depth_empty (unusable): no valid (finite, > 0) pixel.
+    - depth (unusable): no valid (finite, > 0) pixel.
     """
     out = []
     if msg.header.frame_id != image_frame_id:
@@ -32,7 +32,7 @@ def depth_problems(msg: Image, depth: np.ndarray, image_frame_id: str) -> list[D
                                 "(remap depth to the aligned stream)", False))
     valid = depth[depth > 0]
     if valid.size == 0:
-        out.append(DepthProblem("depth_empty", "depth image has no valid (finite, > 0) pixel", True))
+        out.append(DepthProblem("depth", "depth image has no valid (finite, > 0) pixel", True))
     elif valid.size > 1 and valid.min() == valid.max():
         out.append(DepthProblem("depth_saturated", f"depth image is saturated: every valid pixel at "
                                 f"{float(valid.max()):.5g} m ({msg.encoding}); no depth to use", True))

@@ -155,7 +155,7 @@ def test_depth_problems():
     msg = _depth_msg(stuck)
     assert [p.kind for p in depth_problems(msg, depth_to_numpy(msg), "cam")] == ["depth_saturated"]
     msg = _depth_msg(np.zeros((3, 4)))
-    assert [(p.kind, p.unusable) for p in depth_problems(msg, depth_to_numpy(msg), "cam")] == [("depth_empty", True)]
+    assert [(p.kind, p.unusable) for p in depth_problems(msg, depth_to_numpy(msg), "cam")] == [("depth", True)]
 
 
 def test_sync_names_the_stream_whose_stamps_match_no_image():
