@@ -9,6 +9,9 @@
 `publish_collision_objects:=true label_map:=/path/to/labels.yaml` (and `autostart:=false` to have a
 lifecycle manager configure and activate the node). Arguments left empty keep the value of
 the params file (default: the installed config/pose_node.yaml, every parameter with its default).
+namespace:=cam1 (or an enclosing PushRosNamespace) moves the node and everything it publishes but /tf and
+/diagnostics: /cam1/megapose/poses, ..., its inputs /cam1/image, ... unless remapped to absolute names,
+and its TF frames cam1/megapose/<label>. use_sim_time:=true for a bag played with --clock; log_level:=debug.
 Written to the ROS 2 Jazzy launch / launch_ros API.
 """
 from launch import LaunchDescription
@@ -37,19 +40,27 @@ PARAMETER_ARGUMENTS = {
     "publish_collision_objects": "true: publish the objects to MoveIt's planning scene on /collision_object.",
     "autostart": "false: start as an unconfigured managed node and wait for lifecycle transitions.",
 }
-BOOLEAN_PARAMETERS = ("use_depth", "publish_collision_objects", "autostart")
+BOOLEAN_PARAMETERS = ("use_depth", "publish_collision_objects", "autostart", "use_sim_time")
+# Node arguments that are not parameters of the pose node itself: name -> (default, description).
+NODE_ARGUMENTS = {
+    "namespace": ("", "Namespace of the node (its outputs become /<namespace>/megapose/...)."),
+    "use_sim_time": ("", "true: stamp with the /clock time (a bag played with --clock); empty = params file."),
+    "log_level": ("info", "Log level of the node: debug | info | warn | error."),
+}
 
 
 def _node(context):
     overrides = {}
-    for name in PARAMETER_ARGUMENTS:
+    for name in (*PARAMETER_ARGUMENTS, "use_sim_time"):
         value = LaunchConfiguration(name).perform(context)
         if value != "":
             overrides[name] = value.lower() == "true" if name in BOOLEAN_PARAMETERS else value
     remappings = [(topic, LaunchConfiguration(topic).perform(context)) for topic in TOPICS]
     return [Node(package="megapose_ros", executable="pose_node", name="megapose", output="screen",
+                 namespace=LaunchConfiguration("namespace").perform(context),
                  parameters=[LaunchConfiguration("params_file").perform(context), overrides],
-                 remappings=remappings)]
+                 remappings=remappings,
+                 arguments=["--ros-args", "--log-level", LaunchConfiguration("log_level").perform(context)])]
 
 
 def generate_launch_description() -> LaunchDescription:
@@ -61,4 +72,6 @@ def generate_launch_description() -> LaunchDescription:
                   for topic, default in TOPICS.items()]
     arguments += [DeclareLaunchArgument(name, default_value="", description=description)
                   for name, description in PARAMETER_ARGUMENTS.items()]
+    arguments += [DeclareLaunchArgument(name, default_value=default, description=description)
+                  for name, (default, description) in NODE_ARGUMENTS.items()]
     return LaunchDescription(arguments + [OpaqueFunction(function=_node)])
