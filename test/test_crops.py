@@ -21,13 +21,19 @@ SCENE = "test/000002"   # the golden README: LM-O scene 000002
 IMAGE_HW = (480, 640)
 
 
+def lmo_rgb(lmo_dir, image_id: int) -> torch.Tensor:
+    """[3, H, W] RGB in [0, 1] of an LM-O image of the golden scene (its depth is not read: it need not exist)."""
+    rgb = cv2.imread(str(lmo_dir / SCENE / "rgb" / f"{image_id:06d}.png"))[:, :, ::-1].copy()
+    return torch.from_numpy(rgb).permute(2, 0, 1).float() / 255
+
+
 def lmo_image(lmo_dir, image_id: int):
     """([3, H, W] RGB in [0, 1], [H, W] depth metres) of an LM-O image of the golden scene."""
     scene = lmo_dir / SCENE
-    rgb = cv2.imread(str(scene / "rgb" / f"{image_id:06d}.png"))[:, :, ::-1].copy()
+    rgb = lmo_rgb(lmo_dir, image_id)
     depth_scale = json.loads((scene / "scene_camera.json").read_text())[str(image_id)].get("depth_scale", 1.0)
     depth = cv2.imread(str(scene / "depth" / f"{image_id:06d}.png"), cv2.IMREAD_UNCHANGED).astype(np.float32)
-    return torch.from_numpy(rgb).permute(2, 0, 1).float() / 255, torch.from_numpy(depth * depth_scale / 1000)
+    return rgb, torch.from_numpy(depth * depth_scale / 1000)
 
 
 def leaves_image(boxes: np.ndarray) -> np.ndarray:
@@ -71,7 +77,7 @@ def test_crop_geometry_all_10_poses(golden, lmo_dir, prefix):
 
 def test_rgb_crops_match_roi_align(golden, lmo_dir):
     g = golden("crops")
-    rgb, _ = lmo_image(lmo_dir, int(g["rgb_image_id"]))
+    rgb = lmo_rgb(lmo_dir, int(g["rgb_image_id"]))
     boxes = g["rgb_boxes_crop"]
     crops = crop_rgbd(rgb[None], torch.from_numpy(boxes))
     assert crops.shape == (len(boxes), 3, 240, 320)
@@ -88,7 +94,15 @@ def test_depth_crops_and_validity_rule(golden, lmo_dir):
     rgbd = torch.cat((rgb, depth[None]), 0)[None]
     boxes = g["rgbd_boxes_crop"]
     crops = crop_rgbd(rgbd, torch.from_numpy(boxes))
-    assert np.abs(crops[:, :3].numpy() - g["rgb_rgb_crop"]).max() <= roi_align_tol(rgb.numpy(), boxes)
+    # The RGB channels of the RGB-D crop: against the RGB-D record's own crop where the golden set has one;
+    # else against the RGB record's crop only where that record crops the same image with the same boxes.
+    # In every case the depth channel must leave them as the RGB-only crop has them.
+    assert np.array_equal(crops[:, :3].numpy(), crop_rgbd(rgb[None], torch.from_numpy(boxes)).numpy())
+    same_as_rgb_record = (int(g["rgb_image_id"]) == int(g["rgbd_image_id"])
+                          and np.array_equal(g["rgb_boxes_crop"], boxes))
+    reference = g.get("rgbd_rgb_crop", g["rgb_rgb_crop"] if same_as_rgb_record else None)
+    if reference is not None:
+        assert np.abs(crops[:, :3].numpy() - reference).max() <= roi_align_tol(rgb.numpy(), boxes)
     valid = roi_align((depth > 0).float()[None, None], torch.from_numpy(boxes))[:, 0].numpy()
     valid_tol = roi_align_tol((depth > 0).float().numpy(), boxes)
     assert np.abs(valid - g["rgbd_depth_valid_roi"]).max() <= valid_tol
