@@ -218,17 +218,34 @@ def test_default_model_with_depth_and_no_embedded_model_is_geometric(monkeypatch
         PoseEstimator.create(ex.meshes_dir, model="default", use_depth=False)
 
 
-def test_coarse_hypotheses_are_batched_on_the_renderer(bundled, monkeypatch):
-    """One renderer call draws every grid rotation of a detection (no per-hypothesis loop)."""
+def test_estimate_and_track_are_batched_and_never_render(bundled, monkeypatch):
+    """No renderer on the estimate and tracking paths; the coarse stage scores every grid rotation of
+    every detection in one pass, and each ICP round moves all objects (or hypotheses) in one batch."""
+    from megapose_core.inference import geometric
     ex, est = bundled
-    calls = []
-    original = est.renderer.render_depth
+    assert est._renderer is None
+    observed, aligned = [], []
+    original_observe, original_align = geometric.observe_view_points, geometric.align_points_to_depth
 
-    def counting(labels, TCO, K, resolution):
-        calls.append(len(labels))
-        return original(labels, TCO, K, resolution)
+    def observe(vp, depth, K):
+        observed.append(vp.points.shape[0])
+        return original_observe(vp, depth, K)
 
-    monkeypatch.setattr(est.renderer, "render_depth", counting)
-    est.estimate(ex.rgb, ex.K, [Detection(ex.label, ex.box)], depth=ex.frame_depth(0))
-    assert calls[0] == 72 and all(isinstance(n, int) for n in calls)
-    assert len(calls) == 1 + est.settings.n_refiner_iterations
+    def align(points, *args, **kwargs):
+        aligned.append(points.shape[0])
+        return original_align(points, *args, **kwargs)
+
+    monkeypatch.setattr(geometric, "observe_view_points", observe)
+    monkeypatch.setattr(geometric, "align_points_to_depth", align)
+    objs = ex.frames[0]["objects"]
+    s = est.settings
+    results = est.estimate(ex.frame_rgb(0), ex.K, [Detection(o["label"], tuple(o["bbox_obj"])) for o in objs],
+                           depth=ex.frame_depth(0))
+    assert all(r.ok for r in results)
+    D = len(objs)
+    assert observed[0] == D * 72                        # the coarse pass: all hypotheses of all detections
+    assert aligned == [D * s.n_pose_hypotheses] + [D * s.n_finalists] * (s.n_refiner_iterations - 1)
+    observed.clear(), aligned.clear()
+    est.track(ex.frame_rgb(1), ex.K, [(r.label, r.TCO) for r in results], depth=ex.frame_depth(1), n_refiner_iterations=2)
+    assert aligned == [D, D] and observed == [D]
+    assert est._renderer is None

@@ -1,23 +1,33 @@
 """``model="geometric"``: MegaPose's pipeline with the networks replaced by depth geometry — real poses
-from an RGB-D camera with no learned weights.
+from an RGB-D camera with no learned weights, and no rendering at run time.
 
-Full estimate of one detection (box + depth image):
+Each mesh has a precomputed sparse viewpoint model (:mod:`.sparse_viewpoints`, built once when the meshes
+load and cached on disk): for 642 viewpoints around the object, 512 visible surface points with normals
+(and colours) and 64 points on the silhouette outline. Every stage takes, for each pose, the points of the
+viewpoint nearest to it, moved into the camera frame, and reads the depth image under them.
+
+Full estimate (every detection of an image in one batch):
 
 1. **Hypotheses**: every rotation of the SO(3) grid (72 / 576 / 4608), translated to the box by MegaPose's
    auto-depth rule, then moved along the ray of the box centre so that the front of the rotated mesh
    sits at the observed depth inside the box (median of the box's central part; auto-depth alone when
-   the box has too little valid depth).
-2. **Coarse score**: each hypothesis' depth is rendered in one batch at a small crop of the box
-   (``crop_hw``); a per-hypothesis depth shift (robust median of observed − rendered) corrects its
-   distance; the score is the agreement of rendered and observed depth (:mod:`.depth_agreement`: agree
-   for, rendered in front of free space against, occluded neither) times the IoU of the visible
-   silhouette's box with the detection box.
-3. **Refine**: the best ``n_pose_hypotheses`` get one round of render + point-to-plane ICP on the depth
-   image (:mod:`.projective_icp`) and are rescored; the best ``n_finalists`` get the remaining rounds, are
-   rescored, and the best is kept.
+   the box has too little valid depth), and shifted so that its projected box fits the detection box.
+2. **Coarse score** (:func:`.sparse_scores.coarse_scores`): the sparse points of each hypothesis are
+   projected into the depth image; a per-hypothesis depth shift (robust median of observed − point
+   depth) corrects its distance; the score is the agreement of point and observed depth
+   (:mod:`.depth_agreement`: agree for, in front of free space against, occluded neither) times the IoU
+   of the visible points' box with the detection box.
+3. **Refine**: the best ``n_pose_hypotheses`` get one round of point-to-plane ICP on the depth image
+   (:mod:`.sparse_icp`, all hypotheses of all detections in one batch) and are rescored; the best
+   ``n_finalists`` get the remaining rounds, are rescored, and the best is kept. A round re-picks each
+   pose's nearest viewpoint. ``final_render_check`` adds one render-based ICP round and score on the
+   kept pose (the former method; off by default: it is not more accurate, docs/geometric_model.md).
 
-Tracking step of one object: render at the previous pose, ICP onto the new depth image, score by depth
-agreement (no box term: the tracker compares boxes itself). Scores are in [0, 1] like the network's.
+Tracking step (all tracked objects of a frame in one batch): rounds of sparse ICP from the previous
+poses onto the new depth image, then the depth agreement of the same points
+(:func:`.sparse_scores.tracking_scores`; no box term: the tracker compares boxes itself). Scores are in
+[0, 1] like the network's. The renderer is created only if something asks for it (overlays, markers, the
+optional render check).
 """
 from __future__ import annotations
 
@@ -34,9 +44,12 @@ from ..geometry.camera import K_crop_resize, boxes_from_uv, check_K, project_poi
 from ..geometry.transforms import normalize_T
 from ..hypotheses import DEFAULT_SO3_GRID_SIZE, load_so3_grid, poses_from_boxes_autodepth
 from ..meshes import MeshDatabase, simplified_mesh
-from .depth_agreement import box_iou, depth_agreement, depth_shift, grid_masked_boxes, masked_boxes
-from .estimator import Detection, PoseEstimate, check_detection, check_previous_poses
+from .depth_agreement import box_iou, depth_agreement, depth_shift, masked_boxes
 from .projective_icp import align_to_depth, observed_at, surface_from_depth
+from .results import Detection, PoseEstimate, check_detection, check_previous_poses
+from .sparse_icp import align_points_to_depth
+from .sparse_scores import coarse_scores, observe_view_points, tracking_scores
+from .sparse_viewpoints import SparseViewpointSet, ViewpointSettings
 
 MODEL_NAME = "geometric"
 N_POINTS = 2000   # mesh samples for the front-depth placement and the projected boxes
@@ -59,8 +72,8 @@ class GeometricSettings:
         so3_grid_size: coarse rotations per detection (72, 576 or 4608).
         n_pose_hypotheses: best coarse hypotheses given a first round of render + ICP.
         n_finalists: best of those after rescoring, given the remaining rounds.
-        n_refiner_iterations: render + ICP rounds of a full estimate (a tracking step takes its own count).
-        crop_hw: (H, W) of the coarse depth renders; the crop around the box has this aspect.
+        n_refiner_iterations: ICP rounds of a full estimate (a tracking step takes its own count).
+        crop_hw: (H, W) of the renders of the optional render check; the crop around the box has this aspect.
         crop_margin: crop size / box size.
         coarse_tau: agreement band of the coarse score, as a fraction of the object diameter (the grid's
             rotation steps leave depth errors of this order); at least ``min_tau``.
@@ -69,8 +82,12 @@ class GeometricSettings:
         icp_iterations: ICP steps per round of a full estimate.
         track_icp_iterations: ICP steps per round of a tracking step (the motion between frames is small).
         min_box_depth_pixels: fewer valid depth pixels in the box: auto-depth placement only.
-        coarse_max_faces: the coarse renders draw the mesh decimated to this many faces (per-vertex
-            work dominates them; ICP and scores use the full mesh).
+        coarse_max_faces: renders of the simplified mesh (``coarse_label``) draw it decimated to this many
+            faces (per-vertex work dominates them).
+        viewpoints: the build of the sparse viewpoint models (:class:`ViewpointSettings`).
+        viewpoint_cache_dir: folder of their cache (None: ``$MEGAPOSE_CACHE_DIR`` or ~/.cache/megapose_ros;
+            False: build every time, keep nothing on disk).
+        final_render_check: after the sparse rounds, one render-based ICP round and score of the kept pose.
     """
 
     so3_grid_size: int = DEFAULT_SO3_GRID_SIZE
@@ -86,6 +103,9 @@ class GeometricSettings:
     track_icp_iterations: int = 8
     min_box_depth_pixels: int = 30
     coarse_max_faces: int = 2000
+    viewpoints: ViewpointSettings = dataclasses.field(default_factory=ViewpointSettings)
+    viewpoint_cache_dir: str | Path | bool | None = None
+    final_render_check: bool = False
 
 
 @dataclasses.dataclass
@@ -123,14 +143,24 @@ class GeometricPoseEstimator:
         self.mesh_db = mesh_db
         self.settings = settings or GeometricSettings()
         self.model_name = model_name
-        if renderer is None:
-            from ..rendering import Renderer
-            renderer = Renderer(mesh_db)
-        self.renderer = renderer
-        renderer.add_meshes(simplified_mesh(mesh_db[label], self.settings.coarse_max_faces, coarse_label(label))
-                            for label in mesh_db.labels)
+        self._renderer = renderer
         self._grids: dict[int, torch.Tensor] = {}
         self._diameters: dict[str, float] = {}
+        t = time.perf_counter()
+        self.viewpoints = SparseViewpointSet.for_meshes([mesh_db[label] for label in mesh_db.labels],
+                                                        self.settings.viewpoints, self.settings.viewpoint_cache_dir)
+        self.viewpoint_load_s = time.perf_counter() - t
+
+    @property
+    def renderer(self):
+        """The renderer over ``mesh_db`` (with the simplified meshes), created on first use: the estimate
+        and tracking steps never need it unless ``final_render_check`` is on."""
+        if self._renderer is None:
+            from ..rendering import Renderer
+            self._renderer = Renderer(self.mesh_db)
+            self._renderer.add_meshes(simplified_mesh(self.mesh_db[label], self.settings.coarse_max_faces,
+                                                      coarse_label(label)) for label in self.mesh_db.labels)
+        return self._renderer
 
     @classmethod
     def create(cls, meshes_dir: str | Path, mesh_units: str = "mm", labels: Sequence[str] | None = None,
@@ -193,17 +223,6 @@ class GeometricPoseEstimator:
         rows = (torch.arange(h, dtype=torch.float64) - (h - 1) / 2) / sy + cy
         return _Crop(K_c, cols, rows, torch.tensor([1 / sx, 1 / sy]))
 
-    @staticmethod
-    def _sample(depth: np.ndarray, crop: _Crop) -> torch.Tensor:
-        """[h·w] observed depth at the crop pixel centres (nearest pixel; 0 outside the image)."""
-        H, W = depth.shape
-        ui = torch.round(crop.u).long()
-        vi = torch.round(crop.v).long()
-        inside = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
-        out = torch.zeros(ui.shape[0], dtype=torch.float32)
-        out[inside] = torch.from_numpy(_valid(depth[vi[inside].numpy(), ui[inside].numpy()]))
-        return out
-
     # -- stages ------------------------------------------------------------------------------------
     def _place_at_depth(self, TCO: torch.Tensor, label: str, depth: np.ndarray, box) -> torch.Tensor:
         """Move hypotheses [M, 4, 4] along their ray so that the front of the mesh (20th percentile of the
@@ -248,40 +267,53 @@ class GeometricPoseEstimator:
         out[:, 1, 3] += shifts[1] * z / K[1, 1]
         return out
 
-    def _coarse(self, label: str, box, depth: np.ndarray, K: np.ndarray, grid: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor, _Crop, int]:
-        """Scores [M] and depth-corrected poses [M, 4, 4] of every grid rotation; the crop; valid depth
-        pixels in the box."""
-        s = self.settings
+    def _hypotheses(self, label: str, box, depth: np.ndarray, K: np.ndarray, grid: torch.Tensor) -> torch.Tensor:
+        """[M, 4, 4] poses of every grid rotation placed in the box (module docstring, step 1)."""
         M = grid.shape[0]
         K_t = torch.as_tensor(K, dtype=torch.float32)
         box_t = torch.tensor([float(b) for b in box])
-        in_image = _clip_box(box_t, depth.shape)
         points = self.mesh_db.sample_points([label], N_POINTS)
         TCO = poses_from_boxes_autodepth(box_t[None].expand(M, 4), points.expand(M, -1, -1),
                                          K_t[None].expand(M, 3, 3), grid)
         TCO = self._place_at_depth(TCO, label, depth, box)
-        TCO = self._align_to_box(TCO, label, box_t, K_t, depth.shape)
-        crop = self._crop(box, K)
-        observed = self._sample(depth, crop)
-        in_box = (crop.u >= box_t[0]) & (crop.u < box_t[2]) & (crop.v >= box_t[1]) & (crop.v < box_t[3])
-        n_valid = int(((observed > 0) & in_box).sum())
-        h, w = s.crop_hw
-        rendered = self.renderer.render_depth([coarse_label(label)] * M, TCO, crop.K[None].expand(M, 3, 3),
-                                              (h, w)).reshape(M, -1)
-        diam = self.diameter(label)
-        tau = max(s.min_tau, s.coarse_tau * diam)
-        shift = depth_shift(rendered, observed, window=max(2 * tau, 0.02))
-        rendered = torch.where(rendered > 0, rendered + shift[:, None], rendered)
-        agreement = depth_agreement(rendered, observed, tau)
-        H, W = depth.shape
-        in_view = ((crop.u >= -0.5) & (crop.u < W - 0.5) & (crop.v >= -0.5) & (crop.v < H - 0.5))
-        visible = (agreement.visible & in_view).reshape(M, h, w)    # the silhouette the camera could see
-        visible_boxes = grid_masked_boxes(visible, crop.cols, crop.rows, crop.pixel / 2)
-        iou = box_iou(visible_boxes, in_image)
+        return self._align_to_box(TCO, label, box_t, K_t, depth.shape)
+
+    def _coarse_bands(self, labels: Sequence[str]) -> torch.Tensor:
+        """[B] agreement band of the coarse score for each label (metres)."""
+        s = self.settings
+        return torch.tensor([max(s.min_tau, s.coarse_tau * self.diameter(l)) for l in labels])
+
+    def _coarse(self, label_idx: torch.Tensor, TCO: torch.Tensor, boxes: torch.Tensor, tau: torch.Tensor,
+                depth_t: torch.Tensor, K_t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Scores [N] and depth-corrected poses [N, 4, 4] of hypotheses TCO [N, 4, 4] of objects
+        ``label_idx`` [N] for detection boxes [N, 4] (clipped to the image), coarse bands ``tau`` [N]."""
+        obs = observe_view_points(self.viewpoints.view_points(label_idx, TCO), depth_t, K_t)
+        shift = depth_shift(obs.z, obs.observed, window=(2 * tau).clamp_min(0.02))
+        scores = coarse_scores(obs.shifted(shift), tau, boxes)
+        TCO = TCO.clone()
         z = TCO[:, 2, 3]
         TCO[:, :3, 3] *= ((z + shift).clamp_min(0.05) / z)[:, None]
-        return agreement.score * iou, TCO, crop, n_valid
+        return scores, TCO
+
+    def _refine_sparse(self, label_idx: torch.Tensor, TCO: torch.Tensor, depth_t: torch.Tensor, K_t: torch.Tensor,
+                       n_rounds: int, first_gate: torch.Tensor | float, n_iterations: int) -> torch.Tensor:
+        """Rounds of sparse ICP (nearest viewpoint's points, then Gauss-Newton on the depth image) for poses
+        TCO [B, 4, 4]; each round re-picks the viewpoint. Returns the poses [B, 4, 4] float64."""
+        s = self.settings
+        TCO = TCO.double().clone()
+        for round_index in range(n_rounds):
+            vp = self.viewpoints.view_points(label_idx, TCO)
+            gate0 = first_gate if round_index == 0 else max(2 * s.score_tau, 0.02)
+            result = align_points_to_depth(vp.points, vp.normals, vp.valid, depth_t, K_t, gate_start=gate0,
+                                           gate_end=s.score_tau / 2, n_iterations=n_iterations)
+            TCO = result.T @ TCO
+        return TCO
+
+    def _estimate_scores(self, label_idx: torch.Tensor, TCO: torch.Tensor, boxes: torch.Tensor,
+                         depth_t: torch.Tensor, K_t: torch.Tensor) -> torch.Tensor:
+        """[B] score of refined estimates: the coarse score's rule at the final band ``score_tau``."""
+        obs = observe_view_points(self.viewpoints.view_points(label_idx, TCO.float()), depth_t, K_t)
+        return coarse_scores(obs, self.settings.score_tau, boxes)
 
     def _refine(self, labels: Sequence[str], TCO: torch.Tensor, crops: Sequence[_Crop], depth: np.ndarray,
                 K: np.ndarray, n_rounds: int, first_gate: float, n_iterations: int | None = None
@@ -331,16 +363,17 @@ class GeometricPoseEstimator:
     def estimate(self, rgb: np.ndarray, K: np.ndarray, detections: Iterable[Detection | tuple],
                  depth: np.ndarray | None = None, n_refiner_iterations: int | None = None,
                  n_pose_hypotheses: int | None = None) -> list[PoseEstimate]:
-        """Full estimate of every detection of one image (module docstring).
+        """Full estimate of every detection of one image, all detections in one batch (module docstring).
 
         Args:
             rgb: [H, W, 3] (only its size is used). K: [3, 3]. depth: [H, W] metres (0 / NaN = missing),
                 required. detections: :class:`Detection` or (label, box[, score]) tuples.
-            n_refiner_iterations: render + ICP rounds (default ``settings.n_refiner_iterations``).
+            n_refiner_iterations: ICP rounds (default ``settings.n_refiner_iterations``).
 
         Returns:
             one :class:`PoseEstimate` per detection; ``score`` = final depth agreement × visible-box IoU,
-            ``coarse_score`` = the coarse score of the kept hypothesis.
+            ``coarse_score`` = the coarse score of the kept hypothesis; ``timings`` (seconds, shared by the
+            detections of the call) "coarse", "refiner", "total".
 
         Raises:
             DepthRequired: no depth. ValueError: bad image, K or depth size.
@@ -353,63 +386,92 @@ class GeometricPoseEstimator:
         dets = [d if isinstance(d, Detection) else Detection(*d) for d in detections]
         results = [PoseEstimate(label=d.label, TCO=None, box=tuple(float(v) for v in d.box)) for d in dets]
         grid = self._grid(s.so3_grid_size)
+        M = grid.shape[0]
         H, W = depth.shape
+        keep = []
         for i, d in enumerate(dets):
             problem = check_detection(d, (H, W), self.mesh_db)
+            if problem is None and _valid_pixels_in_box(depth, d.box) == 0:
+                problem = f"no valid depth in the box {tuple(round(float(b), 1) for b in d.box)}"
             if problem:
                 results[i].error = problem
-                continue
-            t = time.perf_counter()
-            scores, TCO, crop, n_valid = self._coarse(d.label, d.box, depth, K, grid)
-            if n_valid == 0 or not bool((scores > 0).any()):
-                results[i].error = (f"no valid depth in the box {tuple(round(float(b), 1) for b in d.box)}"
-                                    if n_valid == 0 else "no pose hypothesis agrees with the depth in the box")
-                continue
-            k = max(1, min(top_k, len(scores)))
-            top = torch.sort(scores, descending=True, stable=True).indices[:k]
-            t_coarse = time.perf_counter() - t
-            t = time.perf_counter()
-            box_t = _clip_box(torch.tensor([float(b) for b in d.box]), (H, W))   # the silhouette is seen in the image
-            TCO_k, final = TCO[top].double(), scores[top]
-            if n_rounds > 0:
-                # Round 1 for all k hypotheses, from a wide gate (the grid's steps); the best few go on.
-                gate0 = max(0.02, 2 * max(s.min_tau, s.coarse_tau * self.diameter(d.label)))
-                TCO_k, moved = self._refine([d.label] * k, TCO_k, [crop] * k, depth, K, 1, gate0)
-                final = self._final_scores(moved, depth, K, box_t[None].expand(k, 4))
-                n_final = max(1, min(s.n_finalists, k))
-                keep = torch.sort(final, descending=True, stable=True).indices[:n_final]
-                top, TCO_k = top[keep], TCO_k[keep]
-                if n_rounds > 1:
-                    TCO_k, moved = self._refine([d.label] * n_final, TCO_k, [crop] * n_final, depth, K,
-                                                n_rounds - 1, max(2 * s.score_tau, 0.02))
-                    final = self._final_scores(moved, depth, K, box_t[None].expand(n_final, 4))
-                else:
-                    final = final[keep]
-            best = int(torch.sort(final, descending=True, stable=True).indices[0])
-            r = results[i]
-            r.TCO = normalize_T(TCO_k[best].double()).numpy()
-            r.score = float(final[best])
-            r.coarse_score = float(scores[top[best]])
-            r.timings = {"coarse": t_coarse, "refiner": time.perf_counter() - t}
+            else:
+                keep.append(i)
+        if not keep:
+            return results
+        D = len(keep)
+        labels = [dets[i].label for i in keep]
+        depth_t, K_t = torch.from_numpy(depth), torch.as_tensor(K, dtype=torch.float32)
+        boxes = torch.stack([_clip_box(torch.tensor([float(b) for b in dets[i].box]), (H, W)) for i in keep])  # [D, 4]
+        label_idx = self.viewpoints.label_indices(labels)                                               # [D]
+
+        # Coarse: every grid rotation of every detection, scored from its sparse points in one pass.
+        t = time.perf_counter()
+        TCO = torch.stack([self._hypotheses(dets[i].label, dets[i].box, depth, K, grid) for i in keep])  # [D, M, 4, 4]
+        tau = self._coarse_bands(labels)                                                                # [D]
+        scores, TCO = self._coarse(label_idx.repeat_interleave(M), TCO.reshape(-1, 4, 4),
+                                   boxes.repeat_interleave(M, 0), tau.repeat_interleave(M), depth_t, K_t)
+        scores, TCO = scores.reshape(D, M), TCO.reshape(D, M, 4, 4)
+        k = max(1, min(top_k, M))
+        top = torch.sort(scores, dim=1, descending=True, stable=True).indices[:, :k]                     # [D, k]
+        TCO_k = torch.gather(TCO, 1, top[..., None, None].expand(-1, -1, 4, 4)).double()                # [D, k, 4, 4]
+        final = torch.gather(scores, 1, top)
+        t_coarse = time.perf_counter() - t
+
+        # Refine: round 1 for all k hypotheses of all detections, from a wide gate (the grid's steps);
+        # the best few of each detection go on.
+        t = time.perf_counter()
+        if n_rounds > 0:
+            gate0 = (2 * tau).clamp_min(0.02).double().repeat_interleave(k)
+            TCO_k = self._refine_sparse(label_idx.repeat_interleave(k), TCO_k.reshape(-1, 4, 4), depth_t, K_t, 1,
+                                        gate0, s.icp_iterations)
+            final = self._estimate_scores(label_idx.repeat_interleave(k), TCO_k, boxes.repeat_interleave(k, 0),
+                                          depth_t, K_t).reshape(D, k)
+            n_final = max(1, min(s.n_finalists, k))
+            best_k = torch.sort(final, dim=1, descending=True, stable=True).indices[:, :n_final]          # [D, n_final]
+            top = torch.gather(top, 1, best_k)
+            TCO_k = torch.gather(TCO_k.reshape(D, k, 4, 4), 1, best_k[..., None, None].expand(-1, -1, 4, 4))
+            final = torch.gather(final, 1, best_k)
+            if n_rounds > 1:
+                TCO_k = self._refine_sparse(label_idx.repeat_interleave(n_final), TCO_k.reshape(-1, 4, 4), depth_t,
+                                            K_t, n_rounds - 1, max(2 * s.score_tau, 0.02), s.icp_iterations)
+                final = self._estimate_scores(label_idx.repeat_interleave(n_final), TCO_k,
+                                              boxes.repeat_interleave(n_final, 0), depth_t, K_t).reshape(D, n_final)
+            TCO_k = TCO_k.reshape(D, -1, 4, 4)
+        best = torch.sort(final, dim=1, descending=True, stable=True).indices[:, 0]                      # [D]
+        rows = torch.arange(D)
+        TCO_best, score_best = TCO_k[rows, best], final[rows, best]
+        if s.final_render_check and n_rounds > 0:
+            crops = [self._crop(dets[i].box, K) for i in keep]
+            TCO_best, moved = self._refine(labels, TCO_best, crops, depth, K, 1, max(2 * s.score_tau, 0.02))
+            score_best = self._final_scores(moved, depth, K, boxes)
+        t_refine = time.perf_counter() - t
         total = time.perf_counter() - t0
-        for r in results:
-            if r.ok:
-                r.timings["total"] = total
+        for j, i in enumerate(keep):
+            r = results[i]
+            if not bool(scores[j].gt(0).any()):
+                r.error = "no pose hypothesis agrees with the depth in the box"
+                continue
+            r.TCO = normalize_T(TCO_best[j].double()).numpy()
+            r.score = float(score_best[j])
+            r.coarse_score = float(scores[j, top[j, best[j]]])
+            r.timings = {"coarse": t_coarse, "refiner": t_refine, "total": total}
         return results
 
     def track(self, rgb: np.ndarray, K: np.ndarray, previous: Iterable[tuple[str, np.ndarray]],
               depth: np.ndarray | None = None, n_refiner_iterations: int = 1,
               rescore: bool | None = None) -> list[PoseEstimate]:
-        """Tracking step: ICP of each object from its previous pose onto the new depth image.
+        """Tracking step: sparse ICP of every tracked object from its previous pose onto the new depth image,
+        all objects in one batch.
 
         Args:
             previous: (label, TCO [4, 4]) of each tracked object. depth: required.
-            n_refiner_iterations: render + ICP rounds (0: only score the previous pose).
+            n_refiner_iterations: ICP rounds (each re-picks the viewpoint; 0: only score the previous pose).
             rescore: unused (the score always comes from the refined pose).
 
         Returns:
             one :class:`PoseEstimate` per object; ``score`` = depth agreement of the refined pose, ``box`` =
-            the box of its projected mesh points.
+            the box of its projected silhouette (outline and surface points of its viewpoint).
         """
         t0 = time.perf_counter()
         n_rounds = int(n_refiner_iterations)
@@ -419,24 +481,23 @@ class GeometricPoseEstimator:
         results, keep, labels, TCO = check_previous_poses(previous, self.mesh_db)
         if not keep:
             return results
-        K_t = torch.as_tensor(K, dtype=torch.float32)
-        boxes = self.project_boxes(labels, TCO, K_t)
-        crops = [self._crop(b.tolist(), K) for b in boxes]
-        refined, moved = self._refine(labels, TCO, crops, depth, K, n_rounds, max(2 * self.settings.score_tau, 0.02),
-                                      self.settings.track_icp_iterations)
-        if n_rounds == 0:   # score the previous pose: its own surface samples, unmoved
-            h, w = self.settings.crop_hw
-            rendered = self.renderer.render_depth(labels, TCO, torch.stack([c.K for c in crops]), (h, w))[:, 0]
-            moved = [surface_from_depth(rendered[b].numpy(), crops[b].K.double().numpy()) for b in range(len(labels))]
-        scores = self._final_scores(moved, depth, K, None)
-        new_boxes = self.project_boxes(labels, refined.float(), K_t)
+        s = self.settings
+        depth_t, K_t = torch.from_numpy(depth), torch.as_tensor(K, dtype=torch.float32)
+        label_idx = self.viewpoints.label_indices(labels)
+        refined = self._refine_sparse(label_idx, TCO, depth_t, K_t, n_rounds, max(2 * s.score_tau, 0.02),
+                                      s.track_icp_iterations)
+        t_refine = time.perf_counter() - t0
+        t = time.perf_counter()
+        vp = self.viewpoints.view_points(label_idx, refined)
+        scores = tracking_scores(observe_view_points(vp, depth_t, K_t), s.score_tau)
+        new_boxes = _outline_boxes(vp, K_t)
         total = time.perf_counter() - t0
         for j, i in enumerate(keep):
             r = results[i]
             r.TCO = normalize_T(refined[j].double()).numpy()
             r.score = r.coarse_score = float(scores[j])
             r.box = tuple(float(v) for v in new_boxes[j])
-            r.timings = {"refiner": total, "scoring": 0.0, "total": total}
+            r.timings = {"refiner": t_refine, "scoring": time.perf_counter() - t, "total": total}
         return results
 
     def project_boxes(self, labels: Sequence[str], TCO: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
@@ -455,3 +516,19 @@ def _clip_box(box: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
     """[4] box clipped to an (H, W) image: the part of a detection box that the visible silhouette can cover."""
     H, W = hw
     return torch.stack((box[0].clamp(0, W), box[1].clamp(0, H), box[2].clamp(0, W), box[3].clamp(0, H)))
+
+
+def _valid_pixels_in_box(depth: np.ndarray, box) -> int:
+    """Number of valid depth pixels inside a box (x1, y1, x2, y2) of the [H, W] image."""
+    H, W = depth.shape
+    x1, y1, x2, y2 = (float(b) for b in box)
+    region = depth[max(0, int(np.floor(y1))):min(H, int(np.ceil(y2))), max(0, int(np.floor(x1))):min(W, int(np.ceil(x2)))]
+    return int((_valid(region) > 0).sum())
+
+
+def _outline_boxes(vp, K: torch.Tensor) -> torch.Tensor:
+    """[B, 4] boxes of the projected outline and surface points of :class:`ViewPoints` ``vp`` with K [3, 3]."""
+    pts = torch.cat((vp.contour_points, vp.points), 1)
+    z = pts[..., 2].clamp_min(1e-6)
+    uv = torch.stack((K[0, 0] * pts[..., 0] / z + K[0, 2], K[1, 1] * pts[..., 1] / z + K[1, 2]), -1)
+    return boxes_from_uv(uv)

@@ -1,0 +1,169 @@
+"""Point-to-plane ICP of sparse model points onto a depth image, for a batch of objects at once.
+
+The source of object ``b`` is a set of its surface points with normals in the camera frame ``[B, P, 3]``
+(the points of its nearest viewpoint, :mod:`.sparse_viewpoints`); the target is the observed depth image
+itself, with projective data association (each point is matched with the observed point on its own pixel,
+as in KinectFusion), so no KD-tree is built and no normals are estimated from noisy depth. Each
+iteration projects the moved points, reads the observed depth under them, keeps the pairs whose depth gap
+is inside a gate shrinking over the iterations (occluders in front and background behind fall out), and
+takes one Gauss-Newton step of the Huber-weighted point-to-plane error per object: all objects in one set
+of batched tensor operations. The rules (gate, Huber, step limits, damping) are those of
+:func:`.projective_icp.align_to_depth`, the single-object version on rendered samples.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import torch
+
+MIN_MATCHES = 30
+MIN_ITERATIONS = 3             # before a negligible step may end an object's iterations
+CONVERGED_RAD = 2e-4           # a step below this rotation (~0.01°) and ...
+CONVERGED_M = 1e-4             # ... this translation (0.1 mm) is negligible
+MAX_STEP_RAD = math.radians(10.0)   # largest rotation of one Gauss-Newton step
+
+
+@dataclasses.dataclass
+class ObservedDepth:
+    """The depth image under camera-frame points [B, N, 3]: ``depth`` [B, N] metres (0 where the point is
+    behind the camera, outside the image or unmeasured), pixel centres ``u``, ``v`` [B, N] (long, clipped
+    to the image), ``inside`` [B, N] bool (in front of the camera and inside the image)."""
+
+    depth: torch.Tensor
+    u: torch.Tensor
+    v: torch.Tensor
+    inside: torch.Tensor
+
+
+def observed_depth_at(points: torch.Tensor, depth: torch.Tensor, K: torch.Tensor) -> ObservedDepth:
+    """Observed depth under each point (nearest pixel).
+
+    Args:
+        points: [B, N, 3] camera frame, metres. depth: [H, W] metres (0, NaN, inf, negative = missing).
+        K: [3, 3] intrinsics of ``depth``.
+    """
+    o, u, v, inside = _observe(points.numpy(), depth.numpy(), K.double().numpy())
+    return ObservedDepth(torch.from_numpy(o.astype(np.float32 if points.dtype == torch.float32 else np.float64)),
+                         torch.from_numpy(u), torch.from_numpy(v), torch.from_numpy(inside))
+
+
+def _observe(points: np.ndarray, depth: np.ndarray, K: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """numpy body of :func:`observed_depth_at`: (depth [B, N], u [B, N], v [B, N], inside [B, N])."""
+    H, W = depth.shape
+    z = points[..., 2]
+    front = z > 1e-6
+    zs = np.where(front, z, 1.0)
+    u = np.rint(K[0, 0] * points[..., 0] / zs + K[0, 2])
+    v = np.rint(K[1, 1] * points[..., 1] / zs + K[1, 2])
+    inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    ui = np.clip(u, 0, W - 1).astype(np.int64)
+    vi = np.clip(v, 0, H - 1).astype(np.int64)
+    o = depth[vi, ui].astype(np.float64)
+    good = inside & np.isfinite(o) & (o > 0)
+    return np.where(good, o, 0.0), ui, vi, inside
+
+
+def twist_to_T(x: np.ndarray) -> np.ndarray:
+    """[B, 4, 4] rigid motions of small twists x [B, 6] (wx, wy, wz, tx, ty, tz); rotation by Rodrigues."""
+    w, t = x[:, :3], x[:, 3:]
+    theta = np.linalg.norm(w, axis=1)
+    zero = np.zeros_like(theta)
+    Wx = np.stack((zero, -w[:, 2], w[:, 1], w[:, 2], zero, -w[:, 0], -w[:, 1], w[:, 0], zero), 1).reshape(-1, 3, 3)
+    small = theta < 1e-12
+    th = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0, np.sin(th) / th)
+    b = np.where(small, 0.0, (1 - np.cos(th)) / th ** 2)
+    T = np.tile(np.eye(4), (len(x), 1, 1))
+    T[:, :3, :3] = np.eye(3) + a[:, None, None] * Wx + b[:, None, None] * (Wx @ Wx)
+    T[:, :3, 3] = t
+    return T
+
+
+@dataclasses.dataclass
+class BatchedAlignResult:
+    """``T`` [B, 4, 4] float64 camera-frame motions found (new TCO = T @ TCO), ``n_matches`` [B] of each
+    object's last iteration, ``iterations`` run (the batch stops when every object converged or ran out of
+    matches)."""
+
+    T: torch.Tensor
+    n_matches: torch.Tensor
+    iterations: int
+
+
+def align_points_to_depth(points: torch.Tensor, normals: torch.Tensor, valid: torch.Tensor, depth: torch.Tensor,
+                          K: torch.Tensor, gate_start: torch.Tensor | float, gate_end: float,
+                          n_iterations: int = 15, huber: float | None = None) -> BatchedAlignResult:
+    """Point-to-plane ICP of B point sets onto one depth image (module docstring).
+
+    Args:
+        points: [B, P, 3] camera frame (metres), at the poses to refine; normals: [B, P, 3] unit;
+            valid: [B, P] bool (padding and unused points False).
+        depth: [H, W] observed depth (metres, 0 / NaN = missing); K: [3, 3].
+        gate_start: largest |observed − point| depth gap (m) of a match at the first iteration, a float or
+            [B]; it shrinks geometrically to ``gate_end`` at the last one.
+        n_iterations: Gauss-Newton steps (fewer for an object whose step after the third is negligible).
+        huber: Huber threshold of the residual (m); default gate / 3 at each iteration.
+
+    Returns:
+        :class:`BatchedAlignResult`; an object with fewer than ``MIN_MATCHES`` matches stops moving.
+    """
+    assert points.shape[-1] == 3 and normals.shape == points.shape and valid.shape == points.shape[:2], \
+        f"points / normals must be [B, P, 3] and valid [B, P], got {points.shape}, {normals.shape}, {valid.shape}"
+    # numpy: for a few thousand points the per-operation cost of torch would dominate.
+    p0, n0 = points.double().numpy(), normals.double().numpy()
+    use = valid.numpy()
+    depth_np, K_np = depth.numpy(), K.double().numpy()
+    B = p0.shape[0]
+    start = np.broadcast_to(np.asarray(gate_start.numpy() if torch.is_tensor(gate_start) else gate_start,
+                                       dtype=np.float64), (B,))
+    end = max(float(gate_end), 1e-4)
+    steps = max(1, int(n_iterations))
+    frac = np.linspace(0, 1, steps) if steps > 1 else np.zeros(1)
+    gates = start[None] * (end / start)[None] ** frac[:, None]                 # [iterations, B]
+    T = np.tile(np.eye(4), (B, 1, 1))
+    running = np.ones(B, bool)
+    n_matches = np.zeros(B, np.int64)
+    fx, fy, cx, cy = K_np[0, 0], K_np[1, 1], K_np[0, 2], K_np[1, 2]
+    eye6 = np.eye(6)
+    it = 0
+    for it in range(1, steps + 1):
+        gate = gates[it - 1]
+        R, t = T[:, :3, :3], T[:, :3, 3]
+        p = p0 @ R.transpose(0, 2, 1) + t[:, None]
+        n = n0 @ R.transpose(0, 2, 1)
+        o, u, v, _ = _observe(p, depth_np, K_np)
+        match = use & (o > 0) & (np.abs(o - p[..., 2]) < gate[:, None])
+        counts = match.sum(1)
+        n_matches = np.where(running, counts, n_matches)
+        running &= counts >= MIN_MATCHES
+        if not running.any():
+            break
+        q = np.stack(((u - cx) * o / fx, (v - cy) * o / fy, o), -1)
+        r = ((q - p) * n).sum(-1)
+        delta = (gate / 3 if huber is None else np.full_like(gate, huber))[:, None]
+        wgt = np.where(np.abs(r) <= delta, 1.0, delta / np.maximum(np.abs(r), 1e-12)) * match
+        # Rotation about the matched points' centroid: well conditioned, unlike about the camera centre.
+        c = (p * match[..., None]).sum(1) / np.maximum(counts, 1)[:, None]
+        A = np.concatenate((np.cross(p - c[:, None], n), n), -1)                 # [B, P, 6]
+        Aw = A * wgt[..., None]
+        AtA = Aw.transpose(0, 2, 1) @ A
+        Atb = (Aw * r[..., None]).sum(1)
+        damping = 1e-6 * np.trace(AtA, axis1=1, axis2=2) / 6 + 1e-12           # weak directions do not run away
+        system = AtA + (damping + ~running)[:, None, None] * eye6
+        x = np.linalg.solve(system, Atb[..., None])[..., 0] * running[:, None]
+        # At most one gate of translation and MAX_STEP_RAD of rotation per step.
+        scale = np.minimum(1.0, np.minimum(gate / np.maximum(np.linalg.norm(x[:, 3:], axis=1), 1e-12),
+                                           MAX_STEP_RAD / np.maximum(np.linalg.norm(x[:, :3], axis=1), 1e-12)))
+        x = x * scale[:, None]
+        step = twist_to_T(x)
+        step[:, :3, 3] += c - (step[:, :3, :3] @ c[:, :, None])[:, :, 0]
+        T = step @ T
+        if it >= MIN_ITERATIONS:
+            running &= ~((np.linalg.norm(x[:, :3], axis=1) < CONVERGED_RAD)
+                         & (np.linalg.norm(x[:, 3:], axis=1) < CONVERGED_M))
+            if not running.any():
+                break
+    return BatchedAlignResult(T=torch.from_numpy(T), n_matches=torch.from_numpy(n_matches), iterations=it)

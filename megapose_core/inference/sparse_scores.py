@@ -1,0 +1,79 @@
+"""Scores of the ``geometric`` model from the sparse viewpoint points of each pose (no rendering).
+
+:func:`observe_view_points` reads the depth image under the surface and contour points of a batch of
+poses once; :func:`coarse_scores` (a full estimate's hypotheses: depth agreement × IoU of the visible
+outline's box with the detection box) and :func:`tracking_scores` (a tracked object: depth agreement
+only, the tracker compares boxes itself) turn those readings into scores in [0, 1]. Each score is one
+function, so that another verification (e.g. colour or contour terms) can replace it.
+
+Depth agreement of the surface points is :func:`.depth_agreement.depth_agreement`: a point on observed
+depth counts for, a point in front of space the sensor saw as free counts against, an occluded point
+counts neither — so a lost object (free space) or a fully occluded one (too few points) scores low.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from .depth_agreement import box_iou, depth_agreement, masked_boxes
+from .sparse_icp import observed_depth_at
+from .sparse_viewpoints import ViewPoints
+
+
+@dataclasses.dataclass
+class ObservedViewPoints:
+    """Surface points of B poses and the depth under them: ``z`` [B, P] point depth (0 for padding),
+    ``observed`` [B, P] (0 = missing), ``u``, ``v`` [B, P] pixels, ``inside`` [B, P] (in the image); the
+    same for the contour points: ``contour_z``, ``contour_observed``, ``contour_u``, ``contour_v``,
+    ``contour_inside`` [B, C]."""
+
+    z: torch.Tensor
+    observed: torch.Tensor
+    u: torch.Tensor
+    v: torch.Tensor
+    inside: torch.Tensor
+    contour_z: torch.Tensor
+    contour_observed: torch.Tensor
+    contour_u: torch.Tensor
+    contour_v: torch.Tensor
+    contour_inside: torch.Tensor
+
+    def shifted(self, shift: torch.Tensor) -> "ObservedViewPoints":
+        """The points moved by ``shift`` [B] metres in depth (the pixels kept: a small move along the ray)."""
+        move = lambda z: torch.where(z > 0, z + shift[:, None], z)  # noqa: E731
+        return dataclasses.replace(self, z=move(self.z), contour_z=move(self.contour_z))
+
+
+def observe_view_points(view_points: ViewPoints, depth: torch.Tensor, K: torch.Tensor) -> ObservedViewPoints:
+    """Depth image [H, W] (metres) under the points of ``view_points`` seen with K [3, 3]."""
+    surface = observed_depth_at(view_points.points, depth, K)
+    contour = observed_depth_at(view_points.contour_points, depth, K)
+    z = torch.where(view_points.valid, view_points.points[..., 2], torch.zeros(()))
+    cz = torch.where(view_points.contour_valid, view_points.contour_points[..., 2], torch.zeros(()))
+    return ObservedViewPoints(z.clamp_min(0), surface.depth, surface.u, surface.v, surface.inside,
+                              cz.clamp_min(0), contour.depth, contour.u, contour.v, contour.inside)
+
+
+def visible_boxes(obs: ObservedViewPoints, tau: torch.Tensor | float) -> torch.Tensor:
+    """[B, 4] box (pixel edges) of the surface and contour points that are not occluded (no observed
+    depth more than ``tau`` in front of them; missing depth occludes nothing), their pixels clipped to the
+    image: a silhouette cut by the image border ends on it, as a detection box of a truncated object does."""
+    tau = torch.as_tensor(tau, dtype=obs.z.dtype).reshape(-1, 1)
+    z = torch.cat((obs.z, obs.contour_z), 1)
+    o = torch.cat((obs.observed, obs.contour_observed), 1)
+    seen = (z > 0) & ((o == 0) | (o > z - tau))
+    return masked_boxes(seen, torch.cat((obs.u, obs.contour_u), 1), torch.cat((obs.v, obs.contour_v), 1))
+
+
+def coarse_scores(obs: ObservedViewPoints, tau: torch.Tensor | float, boxes: torch.Tensor) -> torch.Tensor:
+    """[B] score of full-estimate hypotheses: depth agreement of the surface points within ``tau`` (float
+    or [B]) × IoU of the visible points' box with ``boxes`` ([B, 4] or [4], the detection box clipped to
+    the image)."""
+    agreement = depth_agreement(obs.z, obs.observed, tau)
+    return agreement.score * box_iou(visible_boxes(obs, tau), boxes)
+
+
+def tracking_scores(obs: ObservedViewPoints, tau: torch.Tensor | float) -> torch.Tensor:
+    """[B] score of tracked objects at their refined poses: depth agreement of the surface points."""
+    return depth_agreement(obs.z, obs.observed, tau).score
