@@ -40,7 +40,7 @@ from typing import Iterable, Sequence
 import numpy as np
 import torch
 
-from ..geometry.camera import K_crop_resize, boxes_from_uv, check_K, project_points
+from ..geometry.camera import Z_MIN, K_crop_resize, check_K
 from ..geometry.transforms import normalize_T
 from ..hypotheses import DEFAULT_SO3_GRID_SIZE, load_so3_grid, poses_from_boxes_autodepth
 from ..meshes import MeshDatabase, simplified_mesh
@@ -236,9 +236,9 @@ class GeometricPoseEstimator:
         if valid.size < self.settings.min_box_depth_pixels:
             return TCO
         z_ref = float(np.median(valid))
-        points = self.mesh_db.sample_points([label], N_POINTS)[0]                   # [N, 3]
-        z_rel = points @ TCO[:, 2, :3].T                                             # [N, M]
-        front = torch.quantile(z_rel, 0.2, dim=0)                                    # [M]
+        points = self.mesh_db.sample_points([label], N_POINTS)[0].numpy()           # [N, 3]
+        z_rel = points @ TCO[:, 2, :3].numpy().T                                     # [N, M]
+        front = torch.from_numpy(np.quantile(z_rel, 0.2, axis=0))                    # [M] (numpy: no full sort)
         new_z = (z_ref - front).clamp_min(0.05)
         out = TCO.clone()
         out[:, :3, 3] = TCO[:, :3, 3] * (new_z / TCO[:, 2, 3])[:, None]
@@ -501,9 +501,14 @@ class GeometricPoseEstimator:
         return results
 
     def project_boxes(self, labels: Sequence[str], TCO: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
-        """[B, 4] boxes of the projected mesh points at poses TCO [B, 4, 4] with K [3, 3]."""
-        points = self.mesh_db.sample_points(list(labels), N_POINTS)
-        return boxes_from_uv(project_points(points, K[None].expand(len(labels), 3, 3), TCO.float()))
+        """[B, 4] boxes of the projected mesh points at poses TCO [B, 4, 4] with K [3, 3] (the rule of
+        :func:`~megapose_core.geometry.camera.project_points`, in numpy: faster for hundreds of poses)."""
+        points = self.mesh_db.sample_points(list(labels), N_POINTS).numpy()         # [B, N, 3]
+        P = K.float().numpy() @ TCO[:, :3, :].float().numpy()                       # [B, 3, 4]
+        suv = P[:, :, :3] @ points.transpose(0, 2, 1) + P[:, :, 3:]                  # [B, 3, N]
+        z = np.maximum(suv[:, 2], Z_MIN)
+        u, v = suv[:, 0] / z, suv[:, 1] / z
+        return torch.from_numpy(np.stack((u.min(1), v.min(1), u.max(1), v.max(1)), -1))
 
 
 def _valid(depth: np.ndarray) -> np.ndarray:
@@ -527,8 +532,10 @@ def _valid_pixels_in_box(depth: np.ndarray, box) -> int:
 
 
 def _outline_boxes(vp, K: torch.Tensor) -> torch.Tensor:
-    """[B, 4] boxes of the projected outline and surface points of :class:`ViewPoints` ``vp`` with K [3, 3]."""
-    pts = torch.cat((vp.contour_points, vp.points), 1)
-    z = pts[..., 2].clamp_min(1e-6)
-    uv = torch.stack((K[0, 0] * pts[..., 0] / z + K[0, 2], K[1, 1] * pts[..., 1] / z + K[1, 2]), -1)
-    return boxes_from_uv(uv)
+    """[B, 4] boxes of the projected outline and surface points of :class:`ViewPoints` ``vp`` with K [3, 3]
+    (numpy: a torch reduction over a few hundred points costs more in thread wake-ups than in work)."""
+    pts = np.concatenate((vp.contour_points.numpy(), vp.points.numpy()), 1)
+    k = K.double().numpy()
+    z = np.maximum(pts[..., 2], 1e-6)
+    u, v = k[0, 0] * pts[..., 0] / z + k[0, 2], k[1, 1] * pts[..., 1] / z + k[1, 2]
+    return torch.from_numpy(np.stack((u.min(1), v.min(1), u.max(1), v.max(1)), -1))

@@ -68,18 +68,25 @@ def _observe(points: np.ndarray, depth: np.ndarray, K: np.ndarray
 
 def twist_to_T(x: np.ndarray) -> np.ndarray:
     """[B, 4, 4] rigid motions of small twists x [B, 6] (wx, wy, wz, tx, ty, tz); rotation by Rodrigues."""
-    w, t = x[:, :3], x[:, 3:]
-    theta = np.linalg.norm(w, axis=1)
-    zero = np.zeros_like(theta)
-    Wx = np.stack((zero, -w[:, 2], w[:, 1], w[:, 2], zero, -w[:, 0], -w[:, 1], w[:, 0], zero), 1).reshape(-1, 3, 3)
-    small = theta < 1e-12
-    th = np.where(small, 1.0, theta)
-    a = np.where(small, 1.0, np.sin(th) / th)
-    b = np.where(small, 0.0, (1 - np.cos(th)) / th ** 2)
-    T = np.tile(np.eye(4), (len(x), 1, 1))
-    T[:, :3, :3] = np.eye(3) + a[:, None, None] * Wx + b[:, None, None] * (Wx @ Wx)
-    T[:, :3, 3] = t
+    w = x[:, :3]
+    theta = np.sqrt((w * w).sum(1))
+    k = w / np.maximum(theta, 1e-12)[:, None]                                   # unit axis (0 for no turn)
+    s, c = np.sin(theta)[:, None, None], (1 - np.cos(theta))[:, None, None]
+    Kx = np.zeros((len(x), 3, 3))
+    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    Kx -= Kx.transpose(0, 2, 1)
+    T = np.zeros((len(x), 4, 4))
+    T[:, :3, :3] = np.eye(3) + s * Kx + c * (Kx @ Kx)
+    T[:, :3, 3] = x[:, 3:]
+    T[:, 3, 3] = 1
     return T
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a × b over the last axis of [..., 3] arrays (np.cross costs more in axis handling than in work)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), -1)
 
 
 @dataclasses.dataclass
@@ -147,7 +154,7 @@ def align_points_to_depth(points: torch.Tensor, normals: torch.Tensor, valid: to
         wgt = np.where(np.abs(r) <= delta, 1.0, delta / np.maximum(np.abs(r), 1e-12)) * match
         # Rotation about the matched points' centroid: well conditioned, unlike about the camera centre.
         c = (p * match[..., None]).sum(1) / np.maximum(counts, 1)[:, None]
-        A = np.concatenate((np.cross(p - c[:, None], n), n), -1)                 # [B, P, 6]
+        A = np.concatenate((_cross(p - c[:, None], n), n), -1)                   # [B, P, 6]
         Aw = A * wgt[..., None]
         AtA = Aw.transpose(0, 2, 1) @ A
         Atb = (Aw * r[..., None]).sum(1)
@@ -155,15 +162,14 @@ def align_points_to_depth(points: torch.Tensor, normals: torch.Tensor, valid: to
         system = AtA + (damping + ~running)[:, None, None] * eye6
         x = np.linalg.solve(system, Atb[..., None])[..., 0] * running[:, None]
         # At most one gate of translation and MAX_STEP_RAD of rotation per step.
-        scale = np.minimum(1.0, np.minimum(gate / np.maximum(np.linalg.norm(x[:, 3:], axis=1), 1e-12),
-                                           MAX_STEP_RAD / np.maximum(np.linalg.norm(x[:, :3], axis=1), 1e-12)))
-        x = x * scale[:, None]
+        rot, move = np.sqrt((x[:, :3] ** 2).sum(1)), np.sqrt((x[:, 3:] ** 2).sum(1))
+        scale = np.minimum(1.0, np.minimum(gate / np.maximum(move, 1e-12), MAX_STEP_RAD / np.maximum(rot, 1e-12)))
+        x, rot, move = x * scale[:, None], rot * scale, move * scale
         step = twist_to_T(x)
         step[:, :3, 3] += c - (step[:, :3, :3] @ c[:, :, None])[:, :, 0]
         T = step @ T
         if it >= MIN_ITERATIONS:
-            running &= ~((np.linalg.norm(x[:, :3], axis=1) < CONVERGED_RAD)
-                         & (np.linalg.norm(x[:, 3:], axis=1) < CONVERGED_M))
+            running &= ~((rot < CONVERGED_RAD) & (move < CONVERGED_M))
             if not running.any():
                 break
     return BatchedAlignResult(T=torch.from_numpy(T), n_matches=torch.from_numpy(n_matches), iterations=it)
