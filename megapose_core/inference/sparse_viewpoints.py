@@ -29,7 +29,7 @@ import trimesh
 
 from ..meshes import Mesh
 
-BUILD_VERSION = 2                    # bump when the build changes what it stores
+BUILD_VERSION = 3                    # bump when the build changes what it stores
 CACHE_ENV = "MEGAPOSE_CACHE_DIR"     # cache folder override (else $XDG_CACHE_HOME/megapose_ros, ~/.cache/...)
 
 
@@ -170,25 +170,26 @@ def build_viewpoint_model(mesh: Mesh, settings: ViewpointSettings = ViewpointSet
     rel = pts - center
     for start in range(0, V, s.chunk):
         d, a, b = dirs[start:start + s.chunk], e1[start:start + s.chunk], e2[start:start + s.chunk]
-        depth = -(rel @ d.T).T                                                # [c, n]: distance away from the camera
-        ix = np.clip(((rel @ a.T).T / cell + G / 2).astype(np.int64), 0, G - 1)
-        iy = np.clip(((rel @ b.T).T / cell + G / 2).astype(np.int64), 0, G - 1)
+        c = len(d)
+        proj = (rel @ np.concatenate((d, a, b)).T).T                          # [3c, n] in one product
+        depth = -proj[:c]                                                     # [c, n]: distance away from the camera
+        ix = np.clip((proj[c:2 * c] / cell + G / 2).astype(np.int64), 0, G - 1)
+        iy = np.clip((proj[2 * c:] / cell + G / 2).astype(np.int64), 0, G - 1)
         facing = (nrm @ d.T).T > 0.05
-        for j in range(len(d)):
+        for j in range(c):
             v = start + j
             cand = np.flatnonzero(facing[j])
             cells = iy[j, cand] * G + ix[j, cand]
-            # Front-most candidate per occupied cell: sort by (cell, depth), first of each cell.
-            order = np.lexsort((depth[j, cand], cells))
-            cells_sorted = cells[order]
-            first = np.ones(len(order), bool)
-            first[1:] = cells_sorted[1:] != cells_sorted[:-1]
-            winners = cand[order[first]]                                      # one point per occupied cell
-            win_cells = cells_sorted[first]
-            # Points hidden behind a nearer surface of their own cell were dropped; a winner hidden by a
-            # surface in the neighbouring cells (a back layer under a grazing front one) is dropped too.
+            # Front-most candidate per occupied cell: a depth buffer, then one point at that depth per cell.
             zbuf = np.full(G * G, np.inf)
-            zbuf[win_cells] = depth[j, winners]
+            np.minimum.at(zbuf, cells, depth[j, cand])
+            front = depth[j, cand] <= zbuf[cells]
+            owner = np.full(G * G, -1, np.int64)
+            owner[cells[front]] = cand[front]
+            win_cells = np.flatnonzero(owner >= 0)                            # occupied cells, row-major order
+            winners = owner[win_cells]
+            # A winner hidden by a surface in the neighbouring cells (a back layer under a grazing front
+            # one) is dropped too.
             zimg = zbuf.reshape(G, G)
             zmin = cv2.erode(np.where(np.isfinite(zimg), zimg, 1e9).astype(np.float32), np.ones((3, 3), np.uint8))
             ok = depth[j, winners] <= zmin.reshape(-1)[win_cells] + max(3 * cell, 0.1 * radius)
@@ -207,17 +208,11 @@ def build_viewpoint_model(mesh: Mesh, settings: ViewpointSettings = ViewpointSet
             cell_point = np.full(G * G, -1, np.int64)
             cell_point[win_cells] = winners
             # The outline cell's own point, else (a cell the closing filled) that of a neighbour.
-            picks = []
-            for x, y in outline:
-                best = cell_point[y * G + x]
-                if best < 0:
-                    for dy, dx in ((0, 1), (1, 0), (0, -1), (-1, 0), (1, 1), (-1, -1), (1, -1), (-1, 1)):
-                        yy, xx = y + dy, x + dx
-                        if 0 <= yy < G and 0 <= xx < G and cell_point[yy * G + xx] >= 0:
-                            best = cell_point[yy * G + xx]
-                            break
-                picks.append(best)
-            picks = np.asarray(picks)
+            picks = cell_point[outline[:, 1] * G + outline[:, 0]]
+            for dy, dx in ((0, 1), (1, 0), (0, -1), (-1, 0), (1, 1), (-1, -1), (1, -1), (-1, 1)):
+                yy = np.clip(outline[:, 1] + dy, 0, G - 1)
+                xx = np.clip(outline[:, 0] + dx, 0, G - 1)
+                picks = np.where(picks < 0, cell_point[yy * G + xx], picks)
             outward = -np.stack((gx[outline[:, 1], outline[:, 0]], gy[outline[:, 1], outline[:, 0]]), 1)
             norm = np.linalg.norm(outward, axis=1)
             usable = np.flatnonzero((picks >= 0) & (norm > 1e-6))
