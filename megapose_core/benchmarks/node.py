@@ -13,6 +13,9 @@ image 3 of scene 2, the GT boxes of the objects at least 30 % visible, sent at `
 ``first_pose_s`` (first image -> first pose) and ``all_objects_s`` (-> a pose of every object); the node
 estimates new objects a few per frame (``max_new_objects_per_frame``) while tracking the found ones.
 ``--skip-first-pose`` leaves it out.
+
+Then, with a depth model and the LM-O data, a multi-object tracking run (:mod:`.node_multi_track`: the 7
+objects of that frame through a moving-camera sequence; ``--multi-track-s 0`` leaves it out).
 """
 from __future__ import annotations
 
@@ -69,6 +72,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--skip-first-pose", action="store_true",
                         help="skip the first-pose phase (LM-O image 3, several objects: first_pose_s, "
                              "all_objects_s)")
+    from .node_multi_track import add_multi_track_arguments
+    add_multi_track_arguments(parser)
 
 
 def _restamp(msgs: dict, stamp_ns: int) -> None:
@@ -327,4 +332,6 @@ def run(args) -> dict:
     result["node_log"] = str(node.log_path)
     if not args.skip_first_pose:
         result.update(first_pose_phase(args, model, use_depth, local))
+    from .node_multi_track import multi_track_phase
+    result.update(multi_track_phase(args, model, use_depth, local))
     return result
