@@ -1,4 +1,5 @@
-"""Pipeline speed: one tracking step, a full estimate (coarse grid + refiner), peak memory.
+"""Pipeline speed: one tracking step, a full estimate (coarse grid + refiner), peak memory; with the
+geometric model on LM-O, also one tracking step of the 7 objects of the image together.
 
 Scene: a real LM-O image and mesh (image 3 of scene 2, object 5) when the shared data folder exists
 (``--data``, ``$MEGAPOSE_SHARED_DIR`` or ``../shared`` beside the checkout), else the example bundled
@@ -61,6 +62,35 @@ def _lmo_scene(data: str | None):
     return ex.meshes_dir, ex.label, ex.rgb, ex.frame_depth(0), ex.K, ex.box, ex.TCO, "bundled"
 
 
+def _track_all_objects(meshes_dir: Path, args, threads: int) -> dict:
+    """Geometric model: one tracking step of every object of LM-O image 3 that is at least 30 % visible (7),
+    all in one call, from their GT poses moved by a few millimetres: ``track_objects_ms`` (median) and
+    ``track_ms_per_object``."""
+    from ..inference.estimator import PoseEstimator
+    from .node import _lmo_frame
+    _, rgb, depth, K, boxes = _lmo_frame(args.data)
+    labels = [label for label, _ in boxes]
+    gts = json.loads((Path(meshes_dir).parent / "test/000002/scene_gt.json").read_text())["3"]
+    previous = []
+    for g in gts:
+        label = f"obj_{g['obj_id']:06d}"
+        if label in labels:
+            T = np.eye(4)
+            T[:3, :3] = np.array(g["cam_R_m2c"]).reshape(3, 3)
+            T[:3, 3] = np.array(g["cam_t_m2c"]) / 1000 + [0.003, -0.002, 0.004]
+            previous.append((label, T))
+    est = PoseEstimator.create(meshes_dir, model="geometric", use_depth=True, labels=labels, num_threads=threads)
+    times = []
+    for i in range(args.track_steps + 3):
+        t = time.perf_counter()
+        est.track(rgb, K, previous, depth=depth, n_refiner_iterations=1)
+        if i >= 3:
+            times.append(time.perf_counter() - t)
+    ms = 1000 * statistics.median(times)
+    return {"track_objects": len(previous), "track_objects_ms": round(ms, 2),
+            "track_ms_per_object": round(ms / len(previous), 2)}
+
+
 def cpu_flags() -> str:
     """"avx512_bf16", "avx2" or "" (which of these the CPU has, from /proc/cpuinfo): numbers differ by CPU."""
     try:
@@ -107,6 +137,8 @@ def run(args) -> dict:
     result["track_iter_ms"] = round(1000 * statistics.median(times), 2)
     result["track_iter_ms_p90"] = round(1000 * float(np.percentile(times, 90)), 2)
     result["track_hz"] = round(1.0 / statistics.median(times), 1)
+    if scene == "lmo" and model == GEOMETRIC_NAME:
+        result.update(_track_all_objects(meshes_dir, args, threads))
     if not args.skip_estimate:
         est.estimate(rgb, K, [Detection(label, box)], depth=depth, n_refiner_iterations=1)   # warm-up
         t = time.perf_counter()

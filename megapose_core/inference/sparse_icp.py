@@ -23,6 +23,7 @@ MIN_ITERATIONS = 3             # before a negligible step may end an object's it
 CONVERGED_RAD = 2e-4           # a step below this rotation (~0.01°) and ...
 CONVERGED_M = 1e-4             # ... this translation (0.1 mm) is negligible
 MAX_STEP_RAD = math.radians(10.0)   # largest rotation of one Gauss-Newton step
+MIN_FACING = 0.3              # |cos| of the angle between normal and line of sight below which a point is grazing
 
 
 @dataclasses.dataclass
@@ -142,7 +143,10 @@ def align_points_to_depth(points: torch.Tensor, normals: torch.Tensor, valid: to
         p = p0 @ R.transpose(0, 2, 1) + t[:, None]
         n = n0 @ R.transpose(0, 2, 1)
         o, u, v, _ = _observe(p, depth_np, K_np)
-        match = use & (o > 0) & (np.abs(o - p[..., 2]) < gate[:, None])
+        # Grazing points (normal nearly across the line of sight) sit on depth edges, where a pixel mixes
+        # the object with what lies behind it: left out, as the rendered samples' edge rule did.
+        facing = -(n * p).sum(-1) > MIN_FACING * np.sqrt((p * p).sum(-1))
+        match = use & facing & (o > 0) & (np.abs(o - p[..., 2]) < gate[:, None])
         counts = match.sum(1)
         n_matches = np.where(running, counts, n_matches)
         running &= counts >= MIN_MATCHES

@@ -348,3 +348,12 @@ class ViewPoints:
     contour_directions: torch.Tensor
     contour_valid: torch.Tensor
     view: torch.Tensor
+
+    def every(self, stride: int) -> "ViewPoints":
+        """Every ``stride``-th surface point (still spread over the view: they are stored in image order);
+        the contour points unchanged."""
+        if stride <= 1:
+            return self
+        return dataclasses.replace(self, points=self.points[:, ::stride], normals=self.normals[:, ::stride],
+                                   valid=self.valid[:, ::stride],
+                                   colors=None if self.colors is None else self.colors[:, ::stride])
