@@ -46,6 +46,7 @@ class PoseEstimate:
         timings: seconds per stage.
         error: None, or why this detection was skipped.
         icp: None, or the ICP outcome ("accepted", "rejected: ...").
+        verification: None, or the terms of the ``geometric`` model's score (:mod:`.verification`).
     """
 
     label: str
@@ -56,6 +57,7 @@ class PoseEstimate:
     timings: dict = dataclasses.field(default_factory=dict)
     error: str | None = None
     icp: str | None = None
+    verification: dict | None = None
 
     @property
     def ok(self) -> bool:

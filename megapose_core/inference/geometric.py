@@ -36,7 +36,9 @@ from ..hypotheses import DEFAULT_SO3_GRID_SIZE, load_so3_grid, poses_from_boxes_
 from ..meshes import MeshDatabase, simplified_mesh
 from .depth_agreement import box_iou, depth_agreement, depth_shift, grid_masked_boxes, masked_boxes
 from .estimator import Detection, PoseEstimate, check_detection, check_previous_poses
+from .pose_samples import has_colors, samples_from_renders
 from .projective_icp import align_to_depth, observed_at, surface_from_depth
+from .verification import Observation, Verification, VerificationSettings, observation, verify
 
 MODEL_NAME = "geometric"
 N_POINTS = 2000   # mesh samples for the front-depth placement and the projected boxes
@@ -131,6 +133,8 @@ class GeometricPoseEstimator:
                             for label in mesh_db.labels)
         self._grids: dict[int, torch.Tensor] = {}
         self._diameters: dict[str, float] = {}
+        self._has_colors: dict[str, bool] = {}
+        self.verification_settings = VerificationSettings(depth_tau=self.settings.score_tau)
 
     @classmethod
     def create(cls, meshes_dir: str | Path, mesh_units: str = "mm", labels: Sequence[str] | None = None,
@@ -322,6 +326,21 @@ class GeometricPoseEstimator:
             scores[b] = float(score)
         return scores
 
+    def _verify(self, labels: Sequence[str], TCO: torch.Tensor, crops: Sequence[_Crop], obs: Observation,
+                boxes: torch.Tensor | None) -> Verification:
+        """:func:`~.verification.verify` of poses TCO [B, 4, 4] from one depth + colour render each at its
+        crop (surface, mesh colours and outline: :mod:`.pose_samples`); ``boxes`` [B, 4] or None (tracking)."""
+        h, w = self.settings.crop_hw
+        Ks = torch.stack([c.K for c in crops])
+        for label in labels:
+            if label not in self._has_colors:
+                self._has_colors[label] = has_colors(self.mesh_db[label])
+        has_color = [self._has_colors[label] for label in labels]
+        outputs = ("rgb", "depth") if any(has_color) else ("depth",)
+        rendered = self.renderer.render(list(labels), TCO.float(), Ks, (h, w), outputs=outputs)
+        samples = samples_from_renders(rendered.depth[:, 0], Ks, rendered.rgb, has_color)
+        return verify(samples, obs, boxes, self.verification_settings)
+
     def _grid(self, n: int) -> torch.Tensor:
         if n not in self._grids:
             self._grids[n] = load_so3_grid(n)
@@ -351,6 +370,7 @@ class GeometricPoseEstimator:
         n_rounds = s.n_refiner_iterations if n_refiner_iterations is None else int(n_refiner_iterations)
         top_k = s.n_pose_hypotheses if n_pose_hypotheses is None else int(n_pose_hypotheses)
         dets = [d if isinstance(d, Detection) else Detection(*d) for d in detections]
+        obs = observation(depth, rgb, K)
         results = [PoseEstimate(label=d.label, TCO=None, box=tuple(float(v) for v in d.box)) for d in dets]
         grid = self._grid(s.so3_grid_size)
         H, W = depth.shape
@@ -388,9 +408,13 @@ class GeometricPoseEstimator:
             best = int(torch.sort(final, descending=True, stable=True).indices[0])
             r = results[i]
             r.TCO = normalize_T(TCO_k[best].double()).numpy()
-            r.score = float(final[best])
+            t_refine = time.perf_counter() - t
+            t = time.perf_counter()
+            checked = self._verify([d.label], torch.from_numpy(r.TCO)[None], [crop], obs, box_t[None])
+            r.score = float(checked.score[0])
+            r.verification = checked.terms(0)
             r.coarse_score = float(scores[top[best]])
-            r.timings = {"coarse": t_coarse, "refiner": time.perf_counter() - t}
+            r.timings = {"coarse": t_coarse, "refiner": t_refine, "scoring": time.perf_counter() - t}
         total = time.perf_counter() - t0
         for r in results:
             if r.ok:
@@ -422,21 +446,21 @@ class GeometricPoseEstimator:
         K_t = torch.as_tensor(K, dtype=torch.float32)
         boxes = self.project_boxes(labels, TCO, K_t)
         crops = [self._crop(b.tolist(), K) for b in boxes]
-        refined, moved = self._refine(labels, TCO, crops, depth, K, n_rounds, max(2 * self.settings.score_tau, 0.02),
-                                      self.settings.track_icp_iterations)
-        if n_rounds == 0:   # score the previous pose: its own surface samples, unmoved
-            h, w = self.settings.crop_hw
-            rendered = self.renderer.render_depth(labels, TCO, torch.stack([c.K for c in crops]), (h, w))[:, 0]
-            moved = [surface_from_depth(rendered[b].numpy(), crops[b].K.double().numpy()) for b in range(len(labels))]
-        scores = self._final_scores(moved, depth, K, None)
+        refined, _ = self._refine(labels, TCO, crops, depth, K, n_rounds, max(2 * self.settings.score_tau, 0.02),
+                                  self.settings.track_icp_iterations)
+        t_refine = time.perf_counter() - t0
+        t = time.perf_counter()
+        checked = self._verify(labels, refined, crops, observation(depth, rgb, K), None)
+        t_scoring = time.perf_counter() - t
         new_boxes = self.project_boxes(labels, refined.float(), K_t)
         total = time.perf_counter() - t0
         for j, i in enumerate(keep):
             r = results[i]
             r.TCO = normalize_T(refined[j].double()).numpy()
-            r.score = r.coarse_score = float(scores[j])
+            r.score = r.coarse_score = float(checked.score[j])
+            r.verification = checked.terms(j)
             r.box = tuple(float(v) for v in new_boxes[j])
-            r.timings = {"refiner": total, "scoring": 0.0, "total": total}
+            r.timings = {"refiner": t_refine, "scoring": t_scoring, "total": total}
         return results
 
     def project_boxes(self, labels: Sequence[str], TCO: torch.Tensor, K: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,281 @@
+"""Verification of a pose against one RGB-D observation: the score of the training-free ``geometric`` model,
+a number in [0, 1] that a robot can threshold (0.3, the node's ``score_threshold``: at or above, the pose
+is confirmed by the sensor; below, it is not).
+
+Depth agreement alone cannot tell a right pose from a wrong one: any surface of about the right size (a
+piece of table, another object) agrees with some pose of the mesh. The verification adds the evidence
+that such a surface lacks:
+
+* **outline** — where the model's silhouette ends, the observed depth must jump: to the background behind
+  or to an occluder in front. A surface that continues smoothly past the outline is part of a larger
+  surface, not this object.
+* **colour** — where the mesh has colours, the image's colours over the visible, depth-confirmed surface
+  must be the mesh's (chromaticity, robust to the brightness of the lighting).
+* **coverage** — the visible surface must explain the detection box (IoU of its box with the detection
+  box, full estimates only).
+
+Input contract (all torch tensors, one pose per batch entry ``b``; float32 or float64; camera frame =
+OpenCV axes, metres):
+
+* :class:`PoseSamples` — what the model predicts at the pose, as point samples (from a render here; from a
+  precomputed viewpoint model equally well):
+
+  - ``points`` [B, N, 3]: visible surface points in the camera frame (hidden-surface removed: the front
+    surface only); ``valid`` [B, N] bool (padding = False).
+  - ``colors`` [B, N, 3] in [0, 1] (RGB of the mesh at the points), or None; ``has_color`` [B] bool:
+    whether the mesh of pose b has real colours (an uncoloured mesh skips the colour term).
+  - ``contour_points`` [B, M, 3]: points of the silhouette outline (the last surface point inside it),
+    camera frame; ``contour_dirs`` [B, M, 2]: unit outward normal of the outline in the image plane
+    (u, v; pointing away from the object); ``contour_valid`` [B, M] bool.
+
+* :class:`Observation` — ``depth`` [H, W] metres (0 = no measurement; NaN / inf / negative must be
+  replaced by 0 beforehand: :func:`observation`), ``rgb`` [H, W, 3] uint8 (or float in [0, 1]), ``K``
+  [3, 3] of that image.
+* ``boxes`` [B, 4] (x1, y1, x2, y2) detection boxes, or None (tracking: no coverage term).
+
+:func:`verify` returns a :class:`Verification`: per-term values [B] and the combined ``score`` [B]. The
+terms and their calibration are described in ``docs/geometric_model.md`` ("Score").
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+from .depth_agreement import box_iou, depth_agreement, masked_boxes
+
+
+@dataclasses.dataclass
+class PoseSamples:
+    """Model samples at B poses (module docstring): ``points`` [B, N, 3], ``valid`` [B, N], ``colors``
+    [B, N, 3] or None, ``has_color`` [B], ``contour_points`` [B, M, 3], ``contour_dirs`` [B, M, 2],
+    ``contour_valid`` [B, M]."""
+
+    points: torch.Tensor
+    valid: torch.Tensor
+    colors: torch.Tensor | None
+    has_color: torch.Tensor
+    contour_points: torch.Tensor
+    contour_dirs: torch.Tensor
+    contour_valid: torch.Tensor
+
+    def __post_init__(self):
+        B, N = self.points.shape[:2]
+        assert self.points.shape == (B, N, 3), f"points must be [B, N, 3], got {tuple(self.points.shape)}"
+        assert self.valid.shape == (B, N), f"valid must be [B, N] = {(B, N)}, got {tuple(self.valid.shape)}"
+        assert self.colors is None or self.colors.shape == (B, N, 3), "colors must be [B, N, 3] like points"
+        assert self.has_color.shape == (B,), f"has_color must be [B] = {(B,)}"
+        M = self.contour_points.shape[1]
+        assert self.contour_points.shape == (B, M, 3), "contour_points must be [B, M, 3]"
+        assert self.contour_dirs.shape == (B, M, 2), "contour_dirs must be [B, M, 2]"
+        assert self.contour_valid.shape == (B, M), "contour_valid must be [B, M]"
+
+
+@dataclasses.dataclass
+class Observation:
+    """One RGB-D frame: ``depth`` [H, W] metres (0 = missing), ``rgb`` [H, W, 3] uint8 or float in [0, 1],
+    ``K`` [3, 3]."""
+
+    depth: torch.Tensor
+    rgb: torch.Tensor
+    K: torch.Tensor
+
+
+def observation(depth: np.ndarray, rgb: np.ndarray, K: np.ndarray) -> Observation:
+    """:class:`Observation` of a depth image [H, W] metres (0, NaN, inf, negative = missing), an RGB image
+    [H, W, 3] uint8 and K [3, 3]."""
+    depth = np.asarray(depth, dtype=np.float32)
+    depth = np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(0))
+    return Observation(torch.from_numpy(depth), torch.from_numpy(np.ascontiguousarray(rgb, dtype=np.uint8)),
+                       torch.as_tensor(np.asarray(K, dtype=np.float64).reshape(3, 3)))
+
+
+@dataclasses.dataclass
+class VerificationSettings:
+    """Bands and calibration of the verification (``docs/geometric_model.md``, "Score").
+
+    Attributes:
+        depth_tau: depth agreement band of the surface samples (metres; sensor noise + pose error).
+        contour_tau: band within which the observed depth just inside the outline confirms it (metres).
+        jump: smallest observed depth step across the outline that counts as the object's edge (metres).
+        contour_inside_px: the observed depth "inside" is read this many pixels inward of the outline.
+        contour_outside_px: ... and "outside" at these distances outward (a jump at any of them counts).
+        min_contour: fewer confirmed outline samples: the outline term is ``outline_prior``.
+        outline_prior: outline value without enough confirmed outline samples (mostly occluded objects).
+        chroma_sigma: chromaticity difference (r, g of r+g+b normalised colour) of one standard mismatch.
+        min_color: fewer depth-confirmed coloured samples: no colour term.
+        dark: image or mesh colours darker than this (mean of r, g, b) carry no chromaticity.
+        outline_lo, outline_hi: outline fraction mapped to factor 0 and 1 (linear between).
+        color_lo, color_hi: colour similarity mapped to factor 0 and 1.
+    """
+
+    depth_tau: float = 0.01
+    contour_tau: float = 0.02
+    jump: float = 0.02
+    contour_inside_px: float = 2.0
+    contour_outside_px: tuple[float, ...] = (3.0, 6.0)
+    min_contour: int = 10
+    outline_prior: float = 0.3
+    chroma_sigma: float = 0.05
+    min_color: int = 20
+    dark: float = 0.08
+    outline_lo: float = 0.2
+    outline_hi: float = 0.45
+    color_lo: float = 0.15
+    color_hi: float = 0.45
+
+
+@dataclasses.dataclass
+class Verification:
+    """Per pose [B]: ``depth`` agreement in [0, 1]; ``outline`` fraction of confirmed outline samples with a
+    depth jump (``n_contour`` of them); ``color`` similarity in [0, 1] (NaN: no colour term, ``n_color``
+    samples); ``coverage`` IoU of the visible surface's box with the detection box (1 without boxes);
+    ``measured`` fraction of the valid surface samples with an observed depth; ``score`` the combined
+    calibrated score in [0, 1]; ``visible`` [B, N] bool surface samples not occluded."""
+
+    depth: torch.Tensor
+    outline: torch.Tensor
+    n_contour: torch.Tensor
+    color: torch.Tensor
+    n_color: torch.Tensor
+    coverage: torch.Tensor
+    measured: torch.Tensor
+    score: torch.Tensor
+    visible: torch.Tensor
+
+    def terms(self, b: int) -> dict:
+        """The terms of pose b as plain floats (for logs and plots)."""
+        return {k: float(getattr(self, k)[b]) for k in ("depth", "outline", "n_contour", "color", "n_color",
+                                                        "coverage", "measured", "score")}
+
+
+def project(points: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pixel coordinates u, v [B, N] (float) of camera-frame points [B, N, 3] with K [3, 3] (z clamped
+    to 1 mm: points behind the camera land far outside the image)."""
+    z = points[..., 2].clamp_min(1e-3)
+    u = K[0, 0] * points[..., 0] / z + K[0, 2]
+    v = K[1, 1] * points[..., 1] / z + K[1, 2]
+    return u, v
+
+
+def sample_image(image: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Nearest-pixel values of ``image`` [H, W] or [H, W, C] at float pixel coordinates u, v [B, N]:
+    (values [B, N] or [B, N, C], 0 outside the image; ``inside`` [B, N] bool)."""
+    H, W = image.shape[:2]
+    ui, vi = torch.round(u).long(), torch.round(v).long()
+    inside = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
+    flat = (vi.clamp(0, H - 1) * W + ui.clamp(0, W - 1)).reshape(-1)
+    values = image.reshape(H * W, -1)[flat].reshape(*u.shape, -1)
+    values = torch.where(inside[..., None], values, torch.zeros_like(values))
+    return (values[..., 0] if image.dim() == 2 else values), inside
+
+
+def outline_support(samples: PoseSamples, obs: Observation, s: VerificationSettings
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(fraction [B] of the confirmed outline samples across which the observed depth jumps, number [B] of
+    confirmed samples).
+
+    An outline sample at model depth z is *confirmed* when the observed depth ``o_in`` just inside it is
+    within ``contour_tau`` of z, *occluded* when it is in front (then it says nothing), and otherwise
+    refuted (counted, without a jump). Across a confirmed sample the depth *jumps* when, at one of the
+    outward distances, the observed depth is missing (sensors lose depth at edges), outside the image
+    (the object is cut by the border: not counted), or more than ``jump`` away from ``o_in``.
+    """
+    K = obs.K.to(samples.contour_points.dtype)
+    u, v = project(samples.contour_points, K)
+    z = samples.contour_points[..., 2]
+    du, dv = samples.contour_dirs[..., 0], samples.contour_dirs[..., 1]
+    o_in, in_ok = sample_image(obs.depth, u - s.contour_inside_px * du, v - s.contour_inside_px * dv)
+    o_in = o_in.to(z.dtype)
+    measured = samples.contour_valid & in_ok & (o_in > 0)
+    occluded = measured & (o_in < z - s.contour_tau)
+    confirmed = measured & ((o_in - z).abs() < s.contour_tau)
+    jumps = torch.zeros_like(confirmed)
+    out_of_view = torch.zeros_like(confirmed)
+    for px in s.contour_outside_px:
+        o_out, out_ok = sample_image(obs.depth, u + px * du, v + px * dv)
+        o_out = o_out.to(z.dtype)
+        out_of_view |= ~out_ok
+        jumps |= out_ok & ((o_out <= 0) | ((o_out - o_in).abs() > s.jump))
+    counted = measured & ~occluded & ~(out_of_view & ~jumps)
+    n = counted.sum(1)
+    support = (confirmed & jumps & counted).sum(1).to(z.dtype)
+    fraction = torch.where(n >= s.min_contour, support / n.clamp_min(1).to(z.dtype),
+                           torch.full_like(support, s.outline_prior))
+    return fraction, n
+
+
+def chromaticity(rgb: torch.Tensor) -> torch.Tensor:
+    """[..., 2] (r, g) / (r + g + b) of colours [..., 3] in [0, 1] (brightness-free colour)."""
+    total = rgb.sum(-1, keepdim=True).clamp_min(1e-6)
+    return (rgb / total)[..., :2]
+
+
+def color_similarity(samples: PoseSamples, obs: Observation, agree: torch.Tensor, s: VerificationSettings
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(similarity [B] in [0, 1] of image and mesh colours over the depth-confirmed samples ``agree``
+    [B, N], NaN without colours or with fewer than ``min_color`` usable samples; their number [B]).
+
+    Per sample: exp(−|Δ chromaticity|² / (2 σ²)); samples where either colour is dark carry no
+    chromaticity and are left out. The mean over the samples is the similarity."""
+    B = samples.points.shape[0]
+    dtype = samples.points.dtype
+    if samples.colors is None:
+        return torch.full((B,), float("nan"), dtype=dtype), torch.zeros(B, dtype=torch.long)
+    u, v = project(samples.points, obs.K.to(dtype))
+    image_rgb, inside = sample_image(obs.rgb, u, v)
+    image_rgb = image_rgb.to(dtype) / (255.0 if obs.rgb.dtype == torch.uint8 else 1.0)
+    mesh_rgb = samples.colors.to(dtype)
+    usable = (agree & inside & samples.has_color[:, None]
+              & (image_rgb.mean(-1) > s.dark) & (mesh_rgb.mean(-1) > s.dark))
+    diff2 = ((chromaticity(image_rgb) - chromaticity(mesh_rgb)) ** 2).sum(-1)
+    per_sample = torch.exp(-diff2 / (2 * s.chroma_sigma ** 2))
+    n = usable.sum(1)
+    mean = torch.where(usable, per_sample, torch.zeros_like(per_sample)).sum(1) / n.clamp_min(1).to(dtype)
+    return torch.where(n >= s.min_color, mean, torch.full_like(mean, float("nan"))), n
+
+
+def _ramp(x: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
+    return ((x - lo) / (hi - lo)).clamp(0, 1)
+
+
+def verify(samples: PoseSamples, obs: Observation, boxes: torch.Tensor | None = None,
+           settings: VerificationSettings | None = None) -> Verification:
+    """Verification of B poses (module docstring for the input contract).
+
+    Args:
+        samples: :class:`PoseSamples` of the B poses. obs: the frame.
+        boxes: [B, 4] detection boxes (x1, y1, x2, y2) of full estimates, or None (tracking).
+        settings: :class:`VerificationSettings`.
+
+    Returns:
+        :class:`Verification`; ``score`` = depth × coverage × outline factor × colour factor (each factor a
+        linear ramp of its term between the settings' lo and hi; the colour factor is 1 without colours).
+    """
+    s = settings or VerificationSettings()
+    dtype = samples.points.dtype
+    K = obs.K.to(dtype)
+    u, v = project(samples.points, K)
+    observed, inside = sample_image(obs.depth, u, v)
+    observed = observed.to(dtype)
+    z = torch.where(samples.valid, samples.points[..., 2], torch.zeros_like(samples.points[..., 2]))
+    agreement = depth_agreement(z, observed, s.depth_tau)
+    agree = samples.valid & (observed > 0) & ((observed - z).abs() < s.depth_tau)
+    n_valid = samples.valid.sum(1).clamp_min(1).to(dtype)
+    measured = (samples.valid & (observed > 0)).sum(1).to(dtype) / n_valid
+    if boxes is not None:
+        # Samples beyond the image border count at the border: an object cut by the border fills the
+        # (clipped) box of its whole silhouette, as a detector's amodal box clipped to the image.
+        H, W = obs.depth.shape
+        vis_box = masked_boxes(agreement.visible, u.clamp(0, W - 1), v.clamp(0, H - 1))
+        coverage = box_iou(vis_box, boxes.to(torch.float32)).to(dtype)
+    else:
+        coverage = torch.ones_like(agreement.score)
+    outline, n_contour = outline_support(samples, obs, s)
+    color, n_color = color_similarity(samples, obs, agree, s)
+    color_factor = torch.where(torch.isnan(color), torch.ones_like(color), _ramp(color, s.color_lo, s.color_hi))
+    score = agreement.score * coverage * _ramp(outline, s.outline_lo, s.outline_hi) * color_factor
+    return Verification(depth=agreement.score, outline=outline, n_contour=n_contour, color=color,
+                        n_color=n_color, coverage=coverage, measured=measured, score=score.clamp(0, 1),
+                        visible=agreement.visible)
