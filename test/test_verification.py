@@ -1,0 +1,269 @@
+"""The verification score of the ``geometric`` model (``inference/verification.py``, ``pose_samples.py``):
+its terms on synthetic scenes with known answers, and on LM-O image 3 (real Kinect depth) the issue's
+numbers: 24 detections that cannot give a right pose (8 regions picked by looking at the image, each under
+two LM-O labels, and every GT box under another object's label: ``test/data``) must all score below the
+node's ``score_threshold`` 0.3, the right poses of the GT boxes above it; a track that slides off its
+object, or whose object is removed, drops below 0.3."""
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import cKDTree
+
+from megapose_core.evaluation.bop_io import read_ply_vertices
+from megapose_core.inference.estimator import Detection, PoseEstimator
+from megapose_core.inference.pose_samples import outline_of_render, samples_from_renders
+from megapose_core.inference.verification import Observation, PoseSamples, observation, verify
+
+SCORE_THRESHOLD = 0.3       # the node's default score_threshold
+WRONG_DETECTIONS = Path(__file__).parent / "data" / "lmo_image3_wrong_detections.json"
+
+# -- synthetic: a 10 cm square face 5 cm in front of a wall -----------------------------------------------
+H, W = 240, 320
+K_SYN = np.array([[500.0, 0, 160], [0, 500, 120], [0, 0, 1]])
+WALL_Z, FACE_Z, HALF = 1.0, 0.95, 0.05
+RED, GREEN, GREY = (0.8, 0.15, 0.15), (0.15, 0.8, 0.15), (0.5, 0.5, 0.5)
+
+
+def _scene(occluder: bool = False) -> Observation:
+    """Wall at 1 m, the red face at 0.95 m centred on the optical axis; optionally a grey bar at 0.8 m
+    over the face's left edge."""
+    depth = np.full((H, W), WALL_Z, np.float32)
+    rgb = np.full((H, W, 3), 128, np.uint8)
+    half_px = int(round(500 * HALF / FACE_Z))
+    depth[120 - half_px:120 + half_px, 160 - half_px:160 + half_px] = FACE_Z
+    rgb[120 - half_px:120 + half_px, 160 - half_px:160 + half_px] = (np.array(RED) * 255).astype(np.uint8)
+    if occluder:
+        depth[:, 160 - half_px - 8:160 - half_px + 8] = 0.8
+    return observation(depth, rgb, K_SYN)
+
+
+def _square_samples(centre_xy, z, color, has_color=True) -> PoseSamples:
+    """Samples of a square face of half size HALF at depth z around camera-frame (x, y): surface grid,
+    outline on its four edges (1 mm inside) with outward directions."""
+    cx, cy = centre_xy
+    g = np.linspace(-HALF + 0.002, HALF - 0.002, 30)
+    X, Y = np.meshgrid(g, g)
+    points = np.stack((X.ravel() + cx, Y.ravel() + cy, np.full(X.size, z)), -1)
+    e = np.linspace(-HALF + 0.005, HALF - 0.005, 25)
+    edge = HALF - 0.001
+    contour, dirs = [], []
+    for (x, y, d) in [(e, np.full_like(e, -edge), (0, -1)), (e, np.full_like(e, edge), (0, 1)),
+                      (np.full_like(e, -edge), e, (-1, 0)), (np.full_like(e, edge), e, (1, 0))]:
+        contour.append(np.stack((x + cx, y + cy, np.full_like(x, z)), -1))
+        dirs.append(np.tile(np.asarray(d, float), (len(e), 1)))
+    contour, dirs = np.concatenate(contour), np.concatenate(dirs)
+    t = lambda a: torch.from_numpy(np.asarray(a, dtype=np.float64))[None]  # noqa: E731
+    return PoseSamples(points=t(points), valid=torch.ones(1, len(points), dtype=torch.bool),
+                       colors=t(np.tile(color, (len(points), 1))), has_color=torch.tensor([has_color]),
+                       contour_points=t(contour), contour_dirs=t(dirs),
+                       contour_valid=torch.ones(1, len(contour), dtype=torch.bool))
+
+
+def test_right_pose_is_confirmed_by_outline_and_colour():
+    v = verify(_square_samples((0, 0), FACE_Z, RED), _scene())
+    assert v.depth[0] > 0.95 and v.outline[0] > 0.95 and v.color[0] > 0.95
+    assert v.score[0] > 0.9 and v.n_contour[0] == 100
+
+
+def test_piece_of_the_wall_is_refuted_by_its_outline():
+    """The same face placed on the wall (grey like the wall, so colour agrees too): depth agrees, but the
+    wall continues past the outline."""
+    v = verify(_square_samples((0.2, 0.0), WALL_Z, GREY), _scene())
+    assert v.depth[0] > 0.95 and v.outline[0] < 0.05
+    assert v.score[0] < 0.05
+
+
+def test_wrong_colour_is_refuted_and_uncoloured_meshes_skip_the_term():
+    v = verify(_square_samples((0, 0), FACE_Z, GREEN), _scene())
+    assert v.depth[0] > 0.95 and v.outline[0] > 0.95 and v.color[0] < 0.05 and v.score[0] < 0.05
+    v = verify(_square_samples((0, 0), FACE_Z, GREEN, has_color=False), _scene())
+    assert torch.isnan(v.color[0]) and v.score[0] > 0.9
+
+
+def test_occluded_outline_counts_neither_way():
+    v = verify(_square_samples((0, 0), FACE_Z, RED), _scene(occluder=True))
+    assert v.n_contour[0] < 100 and v.outline[0] > 0.95 and v.score[0] > 0.5
+
+
+def test_outline_cut_by_the_image_border_is_not_counted():
+    """A face at the left border: its left edge is outside the image, the three others are measured."""
+    x = -160 / 500 * FACE_Z            # the face's centre on the image's left column
+    depth = np.full((H, W), WALL_Z, np.float32)
+    depth[94:147, :27] = FACE_Z
+    v = verify(_square_samples((x, 0), FACE_Z, RED, has_color=False), observation(depth, np.zeros((H, W, 3), np.uint8), K_SYN))
+    assert 40 <= v.n_contour[0] <= 75 and v.outline[0] > 0.9
+
+
+def test_coverage_is_the_box_iou_of_the_visible_surface():
+    half_px = 500 * HALF / FACE_Z
+    box = torch.tensor([[160 - half_px, 120 - half_px, 160 + half_px, 120 + half_px]])
+    assert verify(_square_samples((0, 0), FACE_Z, RED), _scene(), box).coverage[0] > 0.9
+    assert verify(_square_samples((0, 0), FACE_Z, RED), _scene(), box * 2).coverage[0] < 0.2
+
+
+def test_shapes_are_checked():
+    s = _square_samples((0, 0), FACE_Z, RED)
+    with pytest.raises(AssertionError, match="contour_dirs"):
+        PoseSamples(s.points, s.valid, s.colors, s.has_color, s.contour_points, s.contour_dirs[..., :1], s.contour_valid)
+    with pytest.raises(AssertionError, match="valid"):
+        PoseSamples(s.points, s.valid[:, :5], s.colors, s.has_color, s.contour_points, s.contour_dirs, s.contour_valid)
+
+
+def test_outline_of_a_rendered_disc_points_outward():
+    K = np.array([[100.0, 0, 32], [0, 100, 32], [0, 0, 1]])
+    vv, uu = np.mgrid[:64, :64]
+    depth = np.where((uu - 32) ** 2 + (vv - 32) ** 2 <= 20 ** 2, 0.5, 0).astype(np.float32)
+    points, dirs = outline_of_render(depth, K)
+    u = K[0, 0] * points[:, 0] / points[:, 2] + K[0, 2]
+    v = K[1, 1] * points[:, 1] / points[:, 2] + K[1, 2]
+    radial = np.stack((u - 32, v - 32), -1)
+    r = np.linalg.norm(radial, axis=1)
+    assert len(points) > 80 and np.all(np.abs(r - 20) < 1.5) and np.allclose(points[:, 2], 0.5)
+    assert np.all((dirs * radial / r[:, None]).sum(1) > 0.85)
+    samples = samples_from_renders(depth[None], K[None], None, [False])
+    assert samples.points.shape == (1, int((depth > 0).sum()), 3) and samples.colors is None
+
+
+# -- LM-O image 3 -------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def lmo_image3(lmo_dir):
+    scene = lmo_dir / "test" / "000002"
+    cam = json.loads((scene / "scene_camera.json").read_text())["3"]
+    rgb = cv2.imread(str(scene / "rgb" / "000003.png"))[:, :, ::-1].copy()
+    depth = cv2.imread(str(scene / "depth" / "000003.png"), cv2.IMREAD_UNCHANGED).astype(np.float32)
+    depth *= cam["depth_scale"] / 1000.0
+    gt = {}
+    for g, info in zip(json.loads((scene / "scene_gt.json").read_text())["3"],
+                       json.loads((scene / "scene_gt_info.json").read_text())["3"]):
+        T = np.eye(4)
+        T[:3, :3] = np.asarray(g["cam_R_m2c"]).reshape(3, 3)
+        T[:3, 3] = np.asarray(g["cam_t_m2c"]) / 1000.0
+        x, y, w, h = info["bbox_visib"]
+        gt[f"obj_{g['obj_id']:06d}"] = (T, (x, y, x + w, y + h))
+    return rgb, depth, np.asarray(cam["cam_K"], dtype=np.float64).reshape(3, 3), gt
+
+
+@pytest.fixture(scope="module")
+def lmo_estimator(lmo_dir):
+    return PoseEstimator.create(lmo_dir / "models", model="geometric", use_depth=True)
+
+
+def _adds_over_diameter(lmo_dir, label, T, T_gt) -> float:
+    """Symmetric ADD (mean distance to the nearest GT-posed model point) / object diameter."""
+    info = json.loads((lmo_dir / "models_eval" / "models_info.json").read_text())[str(int(label.split("_")[1]))]
+    pts = read_ply_vertices(lmo_dir / "models_eval" / f"{label}.ply") / 1000.0
+    dist = cKDTree(pts @ T_gt[:3, :3].T + T_gt[:3, 3]).query(pts @ T[:3, :3].T + T[:3, 3])[0]
+    return float(dist.mean() / (info["diameter"] / 1000.0))
+
+
+@pytest.fixture(scope="module")
+def lmo_scored(lmo_dir, lmo_image3, lmo_estimator):
+    """[(name, label, right, score, terms)] of the 8 GT boxes and the 24 wrong detections."""
+    rgb, depth, K, gt = lmo_image3
+    dets = [(f"gt {label}", label, box) for label, (_, box) in gt.items()]
+    for d in json.loads(WRONG_DETECTIONS.read_text()):
+        x, y, w, h = d["bbox"]
+        dets.append((d["region"], f"obj_{d['category_id']:06d}", (x, y, x + w, y + h)))
+    results = lmo_estimator.estimate(rgb, K, [Detection(label, box) for _, label, box in dets], depth=depth)
+    out = []
+    for (name, label, _), r in zip(dets, results):
+        if not r.ok:
+            out.append((name, label, False, 0.0, None))
+            continue
+        right = _adds_over_diameter(lmo_dir, label, r.TCO, gt[label][0]) < 0.1
+        out.append((name, label, right, r.score, r.verification))
+    for row in out:
+        print(row[:4], {k: round(v, 2) for k, v in (row[4] or {}).items()})
+    return out, results
+
+
+def test_lmo_image3_wrong_detections_score_below_threshold(lmo_scored):
+    rows, _ = lmo_scored
+    assert len(rows) == 32 and len(json.loads(WRONG_DETECTIONS.read_text())) == 24
+    right = [r for r in rows if r[2]]
+    wrong = [r for r in rows if not r[2]]
+    assert all(r[0].startswith("gt ") for r in right)       # no wrong box gives a right pose
+    assert len(right) >= 7, [r[:4] for r in rows if r[0].startswith("gt ")]
+    assert len(wrong) >= 24
+    # The issue's numbers: no wrong pose at or above 0.3 (today 15), every right pose above it.
+    assert [r[:4] for r in wrong if r[3] >= SCORE_THRESHOLD] == []
+    assert all(r[3] >= SCORE_THRESHOLD for r in right), [r[:4] for r in right]
+    # ... with margin on both sides.
+    assert max(r[3] for r in wrong) < 0.2 and min(r[3] for r in right) > 0.45
+    for r in rows:
+        assert 0.0 <= r[3] <= 1.0
+
+
+def test_lmo_image3_outline_term_separates_a_piece_of_the_board(lmo_scored):
+    """The term that carries the weight for surfaces of the right size: the board continues past the
+    outline of a pose placed on it, an object's surroundings do not."""
+    rows, _ = lmo_scored
+    board = [r for r in rows if r[0].startswith("board")]
+    right = [r for r in rows if r[2]]
+    assert len(board) == 4 and max(r[4]["outline"] for r in board) < 0.15
+    assert min(r[4]["outline"] for r in right) > 0.35
+    # Depth agreement alone cannot tell them apart: the board agrees as well as the objects do.
+    assert max(r[4]["depth"] for r in board) > min(r[4]["depth"] for r in right)
+
+
+def test_lmo_image3_bop_ar_of_the_gt_boxes(lmo_dir, lmo_scored):
+    """BOP19 AR of the GT-box estimates: the verification changes scores, not poses, so the AR stays what it
+    was (0.779 by ``megapose-eval run ... --detections gt``, the issue's "0.78"; 0.7788 here)."""
+    from megapose_core.evaluation import BopDataset, EvalConfig, evaluate_bop19
+    from megapose_core.evaluation.bop_io import Bop19Results
+    rows, results = lmo_scored
+    est = [r for row, r in zip(rows, results) if row[0].startswith("gt ") and r.ok]
+    dataset = BopDataset(lmo_dir)
+    dataset.targets = [t for t in dataset.targets if (t.scene_id, t.im_id) == (2, 3)]
+    table = Bop19Results.from_rows([dict(scene_id=2, im_id=3, obj_id=int(r.label.split("_")[1]), score=r.score,
+                                         R=r.TCO[:3, :3], t=r.TCO[:3, 3] * 1000.0, time=1.0) for r in est])
+    ar = evaluate_bop19(dataset, table, EvalConfig(), renderer="auto").summary()["ar"]
+    print("AR", ar)
+    assert ar >= 0.775
+
+
+def _support_plane_fill(depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """``depth`` with the pixels of ``mask`` replaced by the plane fitted (least squares in 1/z, which is
+    affine in u, v for a plane) to the ring of pixels around them: the object removed, its support behind."""
+    ring = cv2.dilate(mask.astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool) & ~mask & (depth > 0)
+    v, u = np.nonzero(ring)
+    A = np.stack((u, v, np.ones_like(u)), -1).astype(np.float64)
+    coef = np.linalg.lstsq(A, 1.0 / depth[v, u], rcond=None)[0]
+    vm, um = np.nonzero(mask)
+    out = depth.copy()
+    out[vm, um] = 1.0 / (np.stack((um, vm, np.ones_like(um)), -1) @ coef)
+    return out
+
+
+def test_lmo_image3_track_in_place_slid_and_removed(lmo_image3, lmo_estimator):
+    rgb, depth, K, gt = lmo_image3
+    labels = [label for label in gt if label != "obj_000001"]       # the ape is 20 % visible
+    previous = [(label, gt[label][0]) for label in labels]
+    in_place = lmo_estimator.track(rgb, K, previous, depth=depth)
+    assert all(r.ok and r.score >= SCORE_THRESHOLD for r in in_place), [(r.label, r.score) for r in in_place]
+    # Slid 12 cm sideways: the ICP holds each pose on whatever surface is there (board, other objects).
+    slid = []
+    for label, T in previous:
+        S = T.copy()
+        S[0, 3] += 0.12
+        slid.append((label, S))
+    for _ in range(2):
+        out = lmo_estimator.track(rgb, K, slid, depth=depth)
+        slid = [(r.label, r.TCO) for r in out]
+    assert all(r.score < SCORE_THRESHOLD for r in out), [(r.label, r.score) for r in out]
+    # The holepuncher removed: its pixels replaced by the board's plane behind it.
+    label = "obj_000012"
+    T = gt[label][0]
+    rendered = lmo_estimator.renderer.render_depth([label], torch.from_numpy(T)[None].float(),
+                                                   torch.from_numpy(K)[None].float(), depth.shape)[0, 0].numpy()
+    removed = _support_plane_fill(depth, cv2.dilate((rendered > 0).astype(np.uint8), np.ones((5, 5))).astype(bool))
+    track = [(label, T)]
+    for _ in range(2):
+        r = lmo_estimator.track(rgb, K, track, depth=removed)[0]
+        track = [(label, r.TCO)]
+    assert r.ok and r.score < SCORE_THRESHOLD, r.verification
+    assert lmo_estimator.track(rgb, K, [(label, T)], depth=depth)[0].score >= SCORE_THRESHOLD
