@@ -128,6 +128,34 @@ def test_outline_of_a_rendered_disc_points_outward():
     assert samples.points.shape == (1, int((depth > 0).sum()), 3) and samples.colors is None
 
 
+def test_splatted_surface_samples_give_back_the_rendered_silhouette():
+    """A tracking step's outline comes from its surface samples splatted onto their crop: unmoved, they give
+    the render's silhouette exactly; moved by 2 px worth of translation, the silhouette moves with them."""
+    from megapose_core.inference.pose_samples import splat_depth
+    from megapose_core.inference.projective_icp import surface_from_depth
+    K = np.array([[100.0, 0, 32], [0, 100, 32], [0, 0, 1]])
+    vv, uu = np.mgrid[:64, :64]
+    depth = np.where((uu - 30) ** 2 + (vv - 32) ** 2 <= 15 ** 2, 0.5 + 0.001 * uu, 0).astype(np.float32)
+    surface = surface_from_depth(depth, K)
+    assert np.array_equal(splat_depth(surface.points, K, (64, 64)) > 0, depth > 0)
+    np.testing.assert_allclose(splat_depth(surface.points, K, (64, 64)), depth, atol=1e-6)
+    T = np.eye(4)
+    T[0, 3] = 2 * 0.53 / 100                      # ~2 px to the right at ~0.53 m
+    moved = splat_depth(surface.moved(T).points, K, (64, 64)) > 0
+    assert abs(int(np.nonzero(moved.any(0))[0].min()) - int(np.nonzero((depth > 0).any(0))[0].min()) - 2) <= 1
+    assert abs(int(moved.sum()) - int((depth > 0).sum())) < 0.05 * (depth > 0).sum()
+
+
+def test_mesh_colors_at_the_vertices_are_the_vertex_colours(lmo_dir):
+    from megapose_core.inference.pose_samples import MeshColors, has_colors
+    from megapose_core.meshes import load_mesh
+    mesh = load_mesh(lmo_dir / "models" / "obj_000009.ply")           # the duck: vertex-coloured
+    assert has_colors(mesh)
+    pick = np.arange(0, len(mesh.vertices), 97)
+    got = MeshColors(n_points=2000).at(mesh, mesh.vertices[pick])
+    np.testing.assert_allclose(got, mesh.vertex_colors[pick, :3] / 255.0, atol=1e-9)
+
+
 # -- LM-O image 3 -------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def lmo_image3(lmo_dir):

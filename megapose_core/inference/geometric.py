@@ -15,9 +15,13 @@ Full estimate of one detection (box + depth image):
 3. **Refine**: the best ``n_pose_hypotheses`` get one round of render + point-to-plane ICP on the depth
    image (:mod:`.projective_icp`) and are rescored; the best ``n_finalists`` get the remaining rounds, are
    rescored, and the best is kept.
+4. **Score**: the kept pose is verified against the frame (:mod:`.verification`: depth agreement, box
+   coverage, depth jumps along the outline, mesh colours), from one depth + colour render of it.
 
-Tracking step of one object: render at the previous pose, ICP onto the new depth image, score by depth
-agreement (no box term: the tracker compares boxes itself). Scores are in [0, 1] like the network's.
+Tracking step of one object: render at the previous pose, ICP onto the new depth image, score by the same
+verification (no box term: the tracker compares boxes itself) from the ICP's moved surface samples, with no
+further render. Scores are in [0, 1] like the network's; 0.3 (the node's ``score_threshold``) separates
+confirmed poses from unconfirmed ones.
 """
 from __future__ import annotations
 
@@ -36,7 +40,7 @@ from ..hypotheses import DEFAULT_SO3_GRID_SIZE, load_so3_grid, poses_from_boxes_
 from ..meshes import MeshDatabase, simplified_mesh
 from .depth_agreement import box_iou, depth_agreement, depth_shift, grid_masked_boxes, masked_boxes
 from .estimator import Detection, PoseEstimate, check_detection, check_previous_poses
-from .pose_samples import has_colors, samples_from_renders
+from .pose_samples import MeshColors, has_colors, samples_from_renders, samples_from_surfaces
 from .projective_icp import align_to_depth, observed_at, surface_from_depth
 from .verification import Observation, Verification, VerificationSettings, observation, verify
 
@@ -134,6 +138,7 @@ class GeometricPoseEstimator:
         self._grids: dict[int, torch.Tensor] = {}
         self._diameters: dict[str, float] = {}
         self._has_colors: dict[str, bool] = {}
+        self._mesh_colors = MeshColors()
         self.verification_settings = VerificationSettings(depth_tau=self.settings.score_tau)
 
     @classmethod
@@ -332,14 +337,26 @@ class GeometricPoseEstimator:
         crop (surface, mesh colours and outline: :mod:`.pose_samples`); ``boxes`` [B, 4] or None (tracking)."""
         h, w = self.settings.crop_hw
         Ks = torch.stack([c.K for c in crops])
-        for label in labels:
-            if label not in self._has_colors:
-                self._has_colors[label] = has_colors(self.mesh_db[label])
-        has_color = [self._has_colors[label] for label in labels]
+        has_color = self._mesh_has_colors(labels)
         outputs = ("rgb", "depth") if any(has_color) else ("depth",)
         rendered = self.renderer.render(list(labels), TCO.float(), Ks, (h, w), outputs=outputs)
         samples = samples_from_renders(rendered.depth[:, 0], Ks, rendered.rgb, has_color)
         return verify(samples, obs, boxes, self.verification_settings)
+
+    def _verify_moved(self, labels: Sequence[str], TCO: torch.Tensor, crops: Sequence[_Crop], moved,
+                      obs: Observation) -> Verification:
+        """:func:`~.verification.verify` of poses TCO [B, 4, 4] with no render: from the surface samples
+        ``moved`` that the ICP moved to them (:func:`~.pose_samples.samples_from_surfaces`), no box term."""
+        Ks = torch.stack([c.K for c in crops])
+        samples = samples_from_surfaces(moved, Ks, self.settings.crop_hw, TCO, [self.mesh_db[label] for label in labels],
+                                        self._mesh_colors, self._mesh_has_colors(labels))
+        return verify(samples, obs, None, self.verification_settings)
+
+    def _mesh_has_colors(self, labels: Sequence[str]) -> list[bool]:
+        for label in labels:
+            if label not in self._has_colors:
+                self._has_colors[label] = has_colors(self.mesh_db[label])
+        return [self._has_colors[label] for label in labels]
 
     def _grid(self, n: int) -> torch.Tensor:
         if n not in self._grids:
@@ -358,8 +375,8 @@ class GeometricPoseEstimator:
             n_refiner_iterations: render + ICP rounds (default ``settings.n_refiner_iterations``).
 
         Returns:
-            one :class:`PoseEstimate` per detection; ``score`` = final depth agreement × visible-box IoU,
-            ``coarse_score`` = the coarse score of the kept hypothesis.
+            one :class:`PoseEstimate` per detection; ``score`` = the verification score of the kept pose
+            (its terms in ``verification``), ``coarse_score`` = the coarse score of the kept hypothesis.
 
         Raises:
             DepthRequired: no depth. ValueError: bad image, K or depth size.
@@ -432,8 +449,8 @@ class GeometricPoseEstimator:
             rescore: unused (the score always comes from the refined pose).
 
         Returns:
-            one :class:`PoseEstimate` per object; ``score`` = depth agreement of the refined pose, ``box`` =
-            the box of its projected mesh points.
+            one :class:`PoseEstimate` per object; ``score`` = the verification score of the refined pose
+            (no box term; its terms in ``verification``), ``box`` = the box of its projected mesh points.
         """
         t0 = time.perf_counter()
         n_rounds = int(n_refiner_iterations)
@@ -446,11 +463,15 @@ class GeometricPoseEstimator:
         K_t = torch.as_tensor(K, dtype=torch.float32)
         boxes = self.project_boxes(labels, TCO, K_t)
         crops = [self._crop(b.tolist(), K) for b in boxes]
-        refined, _ = self._refine(labels, TCO, crops, depth, K, n_rounds, max(2 * self.settings.score_tau, 0.02),
-                                  self.settings.track_icp_iterations)
+        refined, moved = self._refine(labels, TCO, crops, depth, K, n_rounds, max(2 * self.settings.score_tau, 0.02),
+                                      self.settings.track_icp_iterations)
         t_refine = time.perf_counter() - t0
         t = time.perf_counter()
-        checked = self._verify(labels, refined, crops, observation(depth, rgb, K), None)
+        obs = observation(depth, rgb, K)
+        if n_rounds > 0:   # the ICP's own surface samples, moved to the refined poses: no render
+            checked = self._verify_moved(labels, refined, crops, moved, obs)
+        else:
+            checked = self._verify(labels, refined, crops, obs, None)
         t_scoring = time.perf_counter() - t
         new_boxes = self.project_boxes(labels, refined.float(), K_t)
         total = time.perf_counter() - t0

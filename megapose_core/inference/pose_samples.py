@@ -1,7 +1,13 @@
-"""The model samples that :mod:`.verification` checks, taken from depth + colour renders of the poses:
-visible surface points with the mesh's colour there, and the silhouette outline with its outward
-direction. A precomputed viewpoint model (surface and contour points per viewpoint) can give the same
-:class:`~.verification.PoseSamples` without a render."""
+"""The model samples that :mod:`.verification` checks: visible surface points with the mesh's colour there,
+and the silhouette outline with its outward direction, taken either
+
+* from depth + colour renders of the poses (:func:`samples_from_renders`; full estimates), or
+* with no render, from the surface samples the ICP already moved to the pose (:func:`samples_from_surfaces`;
+  tracking steps): the outline from those points splatted back onto their crop, the colours from a dense
+  coloured point cloud of the mesh (:class:`MeshColors`).
+
+A precomputed viewpoint model (surface and contour points per viewpoint) can give the same
+:class:`~.verification.PoseSamples` either way."""
 from __future__ import annotations
 
 from typing import Sequence
@@ -10,12 +16,16 @@ import cv2
 import numpy as np
 import torch
 
+from scipy.spatial import cKDTree
+
 from ..meshes import Mesh
+from .projective_icp import SurfaceSamples
 from .verification import PoseSamples
 
 MAX_SURFACE_POINTS = 2000
 MAX_CONTOUR_POINTS = 400
 MIN_COLOR_STD = 2.0     # uint8 levels: a mesh whose vertex colours vary less is uncoloured (uniform grey)
+COLOR_CLOUD_POINTS = 30000   # surface samples of a mesh's colour cloud (besides its vertices)
 
 
 def has_colors(mesh: Mesh) -> bool:
@@ -30,16 +40,57 @@ def vertex_colors(mesh: Mesh) -> np.ndarray | None:
     if mesh.vertex_colors is not None:
         colors = np.asarray(mesh.vertex_colors[:, :3])
     elif mesh.texture is not None and mesh.uv is not None:
-        tex = np.asarray(mesh.texture)[..., :3]
-        H, W = tex.shape[:2]
-        uv = np.mod(np.asarray(mesh.uv, dtype=np.float64), 1.0)
-        # GL's t = 0 is the image's bottom row (as the renderer uploads it).
-        colors = tex[np.rint((1 - uv[:, 1]) * (H - 1)).astype(np.int64), np.rint(uv[:, 0] * (W - 1)).astype(np.int64)]
+        colors = _texture_at(mesh.texture, mesh.uv)
     else:
         return None
     if float(colors.astype(np.float64).std(0).max()) < MIN_COLOR_STD:
         return None
     return colors
+
+
+def _texture_at(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """[N, 3] uint8 texture colours at uv [N, 2] (wrapped; GL's t = 0 is the image's bottom row, as the
+    renderer uploads it)."""
+    tex = np.asarray(texture)[..., :3]
+    H, W = tex.shape[:2]
+    uv = np.mod(np.asarray(uv, dtype=np.float64), 1.0)
+    return tex[np.rint((1 - uv[:, 1]) * (H - 1)).astype(np.int64), np.rint(uv[:, 0] * (W - 1)).astype(np.int64)]
+
+
+class MeshColors:
+    """Colour of a mesh at object-frame points without a render: the colour of the nearest point of a dense
+    coloured cloud (its vertices plus ``COLOR_CLOUD_POINTS`` area-weighted surface samples, colours
+    interpolated from the vertex colours or the texture), in a KD-tree built on first use."""
+
+    def __init__(self, n_points: int = COLOR_CLOUD_POINTS):
+        self.n_points = n_points
+        self._clouds: dict[str, tuple[cKDTree, np.ndarray]] = {}
+
+    def _cloud(self, mesh: Mesh) -> tuple[cKDTree, np.ndarray]:
+        if mesh.label not in self._clouds:
+            tri = mesh.vertices[mesh.faces]                                     # [F, 3, 3]
+            area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+            rng = np.random.default_rng(0)
+            face = rng.choice(len(area), self.n_points, p=area / area.sum())
+            a, b = rng.random((2, self.n_points))
+            flip = a + b > 1
+            a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
+            bary = np.stack((1 - a - b, a, b), -1)[:, :, None]                  # [S, 3, 1]
+            points = np.concatenate((mesh.vertices, (tri[face] * bary).sum(1)))
+            corners = mesh.faces[face]
+            if mesh.vertex_colors is not None:
+                vc = np.asarray(mesh.vertex_colors[:, :3], dtype=np.float64)
+                colors = np.concatenate((vc, (vc[corners] * bary).sum(1)))
+            else:
+                uv = np.asarray(mesh.uv, dtype=np.float64)
+                colors = np.concatenate((_texture_at(mesh.texture, uv), _texture_at(mesh.texture, (uv[corners] * bary).sum(1))))
+            self._clouds[mesh.label] = (cKDTree(points), np.asarray(colors, dtype=np.float64) / 255.0)
+        return self._clouds[mesh.label]
+
+    def at(self, mesh: Mesh, points: np.ndarray) -> np.ndarray:
+        """[N, 3] RGB in [0, 1] of a mesh with colours (:func:`has_colors`) at object-frame points [N, 3]."""
+        tree, colors = self._cloud(mesh)
+        return colors[tree.query(points)[1]]
 
 
 def _backproject(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -101,21 +152,70 @@ def samples_from_renders(depths: np.ndarray | torch.Tensor, Ks: np.ndarray | tor
         pick = _even(len(c), max_contour)
         contour.append(c[pick])
         dirs.append(d[pick])
-    N = max(1, max(len(p) for p in surf))
-    M = max(1, max(len(c) for c in contour))
+    return _batched(surf, cols if colors is not None else None, contour, dirs, has_color)
 
-    def padded(arrays, n, width):
-        out = torch.zeros(B, n, width, dtype=torch.float64)
-        mask = torch.zeros(B, n, dtype=torch.bool)
-        for b, a in enumerate(arrays):
-            out[b, :len(a)] = torch.from_numpy(np.asarray(a, dtype=np.float64).reshape(-1, width))
-            mask[b, :len(a)] = True
-        return out, mask
 
-    points, valid = padded(surf, N, 3)
-    color_t, _ = padded(cols, N, 3)
-    contour_t, contour_valid = padded(contour, M, 3)
-    dirs_t, _ = padded(dirs, M, 2)
-    return PoseSamples(points=points, valid=valid, colors=None if colors is None else color_t,
-                       has_color=torch.tensor(list(has_color), dtype=torch.bool).reshape(B),
-                       contour_points=contour_t, contour_dirs=dirs_t, contour_valid=contour_valid)
+def _padded(arrays: Sequence[np.ndarray], width: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """[B, n_max, width] float64 zero-padded stack of [n_b, width] arrays, and its [B, n_max] validity."""
+    n = max(1, max(len(a) for a in arrays))
+    out = np.zeros((len(arrays), n, width))
+    mask = np.zeros((len(arrays), n), dtype=bool)
+    for b, a in enumerate(arrays):
+        out[b, :len(a)] = np.asarray(a, dtype=np.float64).reshape(-1, width)
+        mask[b, :len(a)] = True
+    return torch.from_numpy(out), torch.from_numpy(mask)
+
+
+def _batched(surf, cols, contour, dirs, has_color) -> PoseSamples:
+    points, valid = _padded(surf, 3)
+    contour_t, contour_valid = _padded(contour, 3)
+    return PoseSamples(points=points, valid=valid, colors=None if cols is None else _padded(cols, 3)[0],
+                       has_color=torch.tensor(list(has_color), dtype=torch.bool).reshape(len(surf)),
+                       contour_points=contour_t, contour_dirs=_padded(dirs, 2)[0], contour_valid=contour_valid)
+
+
+def splat_depth(points: np.ndarray, K: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """[h, w] depth map (0 = empty) of camera-frame points [N, 3] drawn as one pixel each with K [3, 3]
+    (nearest point per pixel), one-pixel holes closed: the silhouette of a point set that came from a
+    render at nearly this pose, one point per pixel."""
+    h, w = hw
+    z = points[:, 2]
+    front = z > 1e-6
+    zs = np.where(front, z, 1.0)
+    u = np.rint(K[0, 0] * points[:, 0] / zs + K[0, 2]).astype(np.int64)
+    v = np.rint(K[1, 1] * points[:, 1] / zs + K[1, 2]).astype(np.int64)
+    keep = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    depth = np.full(h * w, np.inf, np.float32)
+    np.minimum.at(depth, v[keep] * w + u[keep], z[keep].astype(np.float32))
+    depth = np.where(np.isfinite(depth), depth, 0).reshape(h, w).astype(np.float32)
+    filled = cv2.dilate(depth, np.ones((3, 3), np.uint8))           # the largest neighbour depth
+    closed = cv2.morphologyEx((depth > 0).astype(np.uint8), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8)) > 0
+    return np.where((depth == 0) & closed, filled, depth)
+
+
+def samples_from_surfaces(surfaces: Sequence[SurfaceSamples], Ks: np.ndarray | torch.Tensor, hw: tuple[int, int],
+                          TCO: np.ndarray | torch.Tensor, meshes: Sequence[Mesh], colors: MeshColors,
+                          has_color: Sequence[bool], max_points: int = MAX_SURFACE_POINTS,
+                          max_contour: int = MAX_CONTOUR_POINTS) -> PoseSamples:
+    """:class:`~.verification.PoseSamples` of B poses, with no render, from rendered surface samples already
+    moved to the poses (e.g. by the ICP of a tracking step).
+
+    Args:
+        surfaces: B :class:`~.projective_icp.SurfaceSamples` (camera frame, at the poses), each from a render
+            of (h, w) = ``hw`` pixels with Ks[b], at a pose near TCO[b] (one point per rendered pixel).
+        Ks: [B, 3, 3] of those renders. TCO: [B, 4, 4] the poses (object → camera). meshes: the B meshes.
+        colors: the :class:`MeshColors` cache; has_color: B flags (:func:`has_colors`).
+    """
+    as_np = lambda x: np.asarray(x.cpu() if torch.is_tensor(x) else x, dtype=np.float64)  # noqa: E731
+    Ks, TCO = as_np(Ks), as_np(TCO)
+    surf, cols, contour, dirs = [], [], [], []
+    for b, samples in enumerate(surfaces):
+        p = samples.points[_even(len(samples.points), max_points)]
+        surf.append(p)
+        R, t = TCO[b, :3, :3], TCO[b, :3, 3]
+        cols.append(colors.at(meshes[b], (p - t) @ R) if has_color[b] else np.zeros((len(p), 3)))
+        c, d = outline_of_render(splat_depth(samples.points, Ks[b], hw), Ks[b])
+        pick = _even(len(c), max_contour)
+        contour.append(c[pick])
+        dirs.append(d[pick])
+    return _batched(surf, cols, contour, dirs, has_color)

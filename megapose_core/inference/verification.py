@@ -103,7 +103,8 @@ class VerificationSettings:
         contour_outside_px: ... and "outside" at these distances outward (a jump at any of them counts).
         min_contour: fewer confirmed outline samples: the outline term is ``outline_prior``.
         outline_prior: outline value without enough confirmed outline samples (mostly occluded objects).
-        chroma_sigma: chromaticity difference (r, g of r+g+b normalised colour) of one standard mismatch.
+        chroma_mismatch: chromaticity difference (r, g of r+g+b normalised colour) at which a sample
+            counts as a full mismatch.
         min_color: fewer depth-confirmed coloured samples: no colour term.
         dark: image or mesh colours darker than this (mean of r, g, b) carry no chromaticity.
         outline_lo, outline_hi: outline fraction mapped to factor 0 and 1 (linear between).
@@ -117,7 +118,7 @@ class VerificationSettings:
     contour_outside_px: tuple[float, ...] = (3.0, 6.0)
     min_contour: int = 10
     outline_prior: float = 0.3
-    chroma_sigma: float = 0.05
+    chroma_mismatch: float = 0.085
     min_color: int = 20
     dark: float = 0.08
     outline_lo: float = 0.2
@@ -160,15 +161,17 @@ def project(points: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.
 
 
 def sample_image(image: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Nearest-pixel values of ``image`` [H, W] or [H, W, C] at float pixel coordinates u, v [B, N]:
+    """Nearest-pixel values of ``image`` [H, W] or [H, W, C] (CPU) at float pixel coordinates u, v [B, N]:
     (values [B, N] or [B, N, C], 0 outside the image; ``inside`` [B, N] bool)."""
     H, W = image.shape[:2]
-    ui, vi = torch.round(u).long(), torch.round(v).long()
-    inside = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
-    flat = (vi.clamp(0, H - 1) * W + ui.clamp(0, W - 1)).reshape(-1)
-    values = image.reshape(H * W, -1)[flat].reshape(*u.shape, -1)
-    values = torch.where(inside[..., None], values, torch.zeros_like(values))
-    return (values[..., 0] if image.dim() == 2 else values), inside
+    # No torch.round / gather here: for a few thousand values torch wakes its thread pool for them, which
+    # costs milliseconds on a busy CPU; +0.5 and truncation round every pixel inside the image.
+    inside = (u > -0.5) & (u < W - 0.5) & (v > -0.5) & (v < H - 0.5)
+    ui = (u + 0.5).long().clamp(0, W - 1)
+    vi = (v + 0.5).long().clamp(0, H - 1)
+    values = torch.from_numpy(image.numpy()[vi.numpy(), ui.numpy()])
+    values[~inside] = 0
+    return values, inside
 
 
 def outline_support(samples: PoseSamples, obs: Observation, s: VerificationSettings
@@ -217,8 +220,9 @@ def color_similarity(samples: PoseSamples, obs: Observation, agree: torch.Tensor
     """(similarity [B] in [0, 1] of image and mesh colours over the depth-confirmed samples ``agree``
     [B, N], NaN without colours or with fewer than ``min_color`` usable samples; their number [B]).
 
-    Per sample: exp(−|Δ chromaticity|² / (2 σ²)); samples where either colour is dark carry no
-    chromaticity and are left out. The mean over the samples is the similarity."""
+    Per sample: max(0, 1 − (|Δ chromaticity| / ``chroma_mismatch``)²) (the weight of the depth agreement);
+    samples where either colour is dark carry no chromaticity and are left out. The mean over the samples
+    is the similarity."""
     B = samples.points.shape[0]
     dtype = samples.points.dtype
     if samples.colors is None:
@@ -230,7 +234,7 @@ def color_similarity(samples: PoseSamples, obs: Observation, agree: torch.Tensor
     usable = (agree & inside & samples.has_color[:, None]
               & (image_rgb.mean(-1) > s.dark) & (mesh_rgb.mean(-1) > s.dark))
     diff2 = ((chromaticity(image_rgb) - chromaticity(mesh_rgb)) ** 2).sum(-1)
-    per_sample = torch.exp(-diff2 / (2 * s.chroma_sigma ** 2))
+    per_sample = (1 - diff2 * (1 / s.chroma_mismatch ** 2)).clamp_min(0)
     n = usable.sum(1)
     mean = torch.where(usable, per_sample, torch.zeros_like(per_sample)).sum(1) / n.clamp_min(1).to(dtype)
     return torch.where(n >= s.min_color, mean, torch.full_like(mean, float("nan"))), n
