@@ -23,6 +23,8 @@ from .projective_icp import SurfaceSamples
 from .verification import PoseSamples
 
 MAX_SURFACE_POINTS = 2000
+MAX_TRACK_POINTS = 1000    # a tracking step's surface samples
+MAX_TRACK_COLORS = 300     # ... of which this many get a colour look-up (KD-tree queries dominate the cost)
 MAX_CONTOUR_POINTS = 400
 MIN_COLOR_STD = 2.0     # uint8 levels: a mesh whose vertex colours vary less is uncoloured (uniform grey)
 COLOR_CLOUD_POINTS = 30000   # surface samples of a mesh's colour cloud (besides its vertices)
@@ -195,8 +197,8 @@ def splat_depth(points: np.ndarray, K: np.ndarray, hw: tuple[int, int]) -> np.nd
 
 def samples_from_surfaces(surfaces: Sequence[SurfaceSamples], Ks: np.ndarray | torch.Tensor, hw: tuple[int, int],
                           TCO: np.ndarray | torch.Tensor, meshes: Sequence[Mesh], colors: MeshColors,
-                          has_color: Sequence[bool], max_points: int = MAX_SURFACE_POINTS,
-                          max_contour: int = MAX_CONTOUR_POINTS) -> PoseSamples:
+                          has_color: Sequence[bool], max_points: int = MAX_TRACK_POINTS,
+                          max_colors: int = MAX_TRACK_COLORS, max_contour: int = MAX_CONTOUR_POINTS) -> PoseSamples:
     """:class:`~.verification.PoseSamples` of B poses, with no render, from rendered surface samples already
     moved to the poses (e.g. by the ICP of a tracking step).
 
@@ -205,6 +207,8 @@ def samples_from_surfaces(surfaces: Sequence[SurfaceSamples], Ks: np.ndarray | t
             of (h, w) = ``hw`` pixels with Ks[b], at a pose near TCO[b] (one point per rendered pixel).
         Ks: [B, 3, 3] of those renders. TCO: [B, 4, 4] the poses (object → camera). meshes: the B meshes.
         colors: the :class:`MeshColors` cache; has_color: B flags (:func:`has_colors`).
+        max_points: surface samples per pose, of which ``max_colors`` (evenly spread) get their mesh colour
+            (the others NaN), ``max_contour`` outline samples.
     """
     as_np = lambda x: np.asarray(x.cpu() if torch.is_tensor(x) else x, dtype=np.float64)  # noqa: E731
     Ks, TCO = as_np(Ks), as_np(TCO)
@@ -213,7 +217,11 @@ def samples_from_surfaces(surfaces: Sequence[SurfaceSamples], Ks: np.ndarray | t
         p = samples.points[_even(len(samples.points), max_points)]
         surf.append(p)
         R, t = TCO[b, :3, :3], TCO[b, :3, 3]
-        cols.append(colors.at(meshes[b], (p - t) @ R) if has_color[b] else np.zeros((len(p), 3)))
+        c = np.full((len(p), 3), np.nan)
+        if has_color[b]:
+            look = _even(len(p), max_colors)
+            c[look] = colors.at(meshes[b], (p[look] - t) @ R)
+        cols.append(c)
         c, d = outline_of_render(splat_depth(samples.points, Ks[b], hw), Ks[b])
         pick = _even(len(c), max_contour)
         contour.append(c[pick])

@@ -22,15 +22,16 @@ OpenCV axes, metres):
 
   - ``points`` [B, N, 3]: visible surface points in the camera frame (hidden-surface removed: the front
     surface only); ``valid`` [B, N] bool (padding = False).
-  - ``colors`` [B, N, 3] in [0, 1] (RGB of the mesh at the points), or None; ``has_color`` [B] bool:
-    whether the mesh of pose b has real colours (an uncoloured mesh skips the colour term).
+  - ``colors`` [B, N, 3] in [0, 1] (RGB of the mesh at the points; NaN where not looked up), or None;
+    ``has_color`` [B] bool: whether the mesh of pose b has real colours (an uncoloured mesh skips the
+    colour term).
   - ``contour_points`` [B, M, 3]: points of the silhouette outline (the last surface point inside it),
     camera frame; ``contour_dirs`` [B, M, 2]: unit outward normal of the outline in the image plane
     (u, v; pointing away from the object); ``contour_valid`` [B, M] bool.
 
-* :class:`Observation` — ``depth`` [H, W] metres (0 = no measurement; NaN / inf / negative must be
-  replaced by 0 beforehand: :func:`observation`), ``rgb`` [H, W, 3] uint8 (or float in [0, 1]), ``K``
-  [3, 3] of that image.
+* :class:`Observation` — ``depth`` [H, W] metres (0, NaN, inf and negative values = no measurement),
+  ``rgb`` [H, W, 3] uint8 (or float in [0, 1]), ``K`` [3, 3] of that image (:func:`observation` wraps
+  numpy images without copying them).
 * ``boxes`` [B, 4] (x1, y1, x2, y2) detection boxes, or None (tracking: no coverage term).
 
 :func:`verify` returns a :class:`Verification`: per-term values [B] and the combined ``score`` [B]. The
@@ -74,8 +75,8 @@ class PoseSamples:
 
 @dataclasses.dataclass
 class Observation:
-    """One RGB-D frame: ``depth`` [H, W] metres (0 = missing), ``rgb`` [H, W, 3] uint8 or float in [0, 1],
-    ``K`` [3, 3]."""
+    """One RGB-D frame: ``depth`` [H, W] metres (0, NaN, inf, negative = missing), ``rgb`` [H, W, 3] uint8 or
+    float in [0, 1], ``K`` [3, 3]."""
 
     depth: torch.Tensor
     rgb: torch.Tensor
@@ -84,10 +85,10 @@ class Observation:
 
 def observation(depth: np.ndarray, rgb: np.ndarray, K: np.ndarray) -> Observation:
     """:class:`Observation` of a depth image [H, W] metres (0, NaN, inf, negative = missing), an RGB image
-    [H, W, 3] uint8 and K [3, 3]."""
-    depth = np.asarray(depth, dtype=np.float32)
-    depth = np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(0))
-    return Observation(torch.from_numpy(depth), torch.from_numpy(np.ascontiguousarray(rgb, dtype=np.uint8)),
+    [H, W, 3] uint8 and K [3, 3]; no copy of the images (the invalid depth values are cleaned where they
+    are read, :func:`sample_depth`)."""
+    return Observation(torch.from_numpy(np.asarray(depth, dtype=np.float32)),
+                       torch.from_numpy(np.asarray(rgb, dtype=np.uint8)),
                        torch.as_tensor(np.asarray(K, dtype=np.float64).reshape(3, 3)))
 
 
@@ -174,6 +175,13 @@ def sample_image(image: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> tuple
     return values, inside
 
 
+def sample_depth(depth: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`sample_image` of a depth image [H, W], with every invalid value (0, NaN, inf, negative) read
+    as 0 (no measurement)."""
+    values, inside = sample_image(depth, u, v)
+    return torch.where(torch.isfinite(values) & (values > 0), values, torch.zeros_like(values)), inside
+
+
 def outline_support(samples: PoseSamples, obs: Observation, s: VerificationSettings
                     ) -> tuple[torch.Tensor, torch.Tensor]:
     """(fraction [B] of the confirmed outline samples across which the observed depth jumps, number [B] of
@@ -189,7 +197,7 @@ def outline_support(samples: PoseSamples, obs: Observation, s: VerificationSetti
     u, v = project(samples.contour_points, K)
     z = samples.contour_points[..., 2]
     du, dv = samples.contour_dirs[..., 0], samples.contour_dirs[..., 1]
-    o_in, in_ok = sample_image(obs.depth, u - s.contour_inside_px * du, v - s.contour_inside_px * dv)
+    o_in, in_ok = sample_depth(obs.depth, u - s.contour_inside_px * du, v - s.contour_inside_px * dv)
     o_in = o_in.to(z.dtype)
     measured = samples.contour_valid & in_ok & (o_in > 0)
     occluded = measured & (o_in < z - s.contour_tau)
@@ -197,7 +205,7 @@ def outline_support(samples: PoseSamples, obs: Observation, s: VerificationSetti
     jumps = torch.zeros_like(confirmed)
     out_of_view = torch.zeros_like(confirmed)
     for px in s.contour_outside_px:
-        o_out, out_ok = sample_image(obs.depth, u + px * du, v + px * dv)
+        o_out, out_ok = sample_depth(obs.depth, u + px * du, v + px * dv)
         o_out = o_out.to(z.dtype)
         out_of_view |= ~out_ok
         jumps |= out_ok & ((o_out <= 0) | ((o_out - o_in).abs() > s.jump))
@@ -231,7 +239,7 @@ def color_similarity(samples: PoseSamples, obs: Observation, agree: torch.Tensor
     image_rgb, inside = sample_image(obs.rgb, u, v)
     image_rgb = image_rgb.to(dtype) / (255.0 if obs.rgb.dtype == torch.uint8 else 1.0)
     mesh_rgb = samples.colors.to(dtype)
-    usable = (agree & inside & samples.has_color[:, None]
+    usable = (agree & inside & samples.has_color[:, None] & torch.isfinite(mesh_rgb).all(-1)
               & (image_rgb.mean(-1) > s.dark) & (mesh_rgb.mean(-1) > s.dark))
     diff2 = ((chromaticity(image_rgb) - chromaticity(mesh_rgb)) ** 2).sum(-1)
     per_sample = (1 - diff2 * (1 / s.chroma_mismatch ** 2)).clamp_min(0)
@@ -261,7 +269,7 @@ def verify(samples: PoseSamples, obs: Observation, boxes: torch.Tensor | None = 
     dtype = samples.points.dtype
     K = obs.K.to(dtype)
     u, v = project(samples.points, K)
-    observed, inside = sample_image(obs.depth, u, v)
+    observed, inside = sample_depth(obs.depth, u, v)
     observed = observed.to(dtype)
     z = torch.where(samples.valid, samples.points[..., 2], torch.zeros_like(samples.points[..., 2]))
     agreement = depth_agreement(z, observed, s.depth_tau)
