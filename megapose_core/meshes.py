@@ -152,6 +152,25 @@ def load_mesh(path: str | Path, label: str | None = None, units: str = "mm",
                 texture=texture, vertex_normals=normals)
 
 
+MIN_COLOR_STD = 2.0   # uint8 levels: a mesh whose colours vary less has one uniform colour
+
+
+def has_varying_colors(mesh: Mesh) -> bool:
+    """Whether the mesh's colours (vertex colours, or its texture at the vertices' uv) vary over it: a
+    mesh without colours, with one uniform colour, or with the uniform placeholder that trimesh gives for
+    a texture file it cannot find carries no colour evidence."""
+    if mesh.vertex_colors is not None:
+        colors = np.asarray(mesh.vertex_colors[:, :3])
+    elif mesh.texture is not None and mesh.uv is not None:
+        tex = np.asarray(mesh.texture)[..., :3]
+        H, W = tex.shape[:2]
+        uv = np.mod(np.asarray(mesh.uv, dtype=np.float64), 1.0)
+        colors = tex[np.rint((1 - uv[:, 1]) * (H - 1)).astype(np.int64), np.rint(uv[:, 0] * (W - 1)).astype(np.int64)]
+    else:
+        return False
+    return float(colors.astype(np.float64).std(0).max()) >= MIN_COLOR_STD
+
+
 def simplified_mesh(mesh: Mesh, max_faces: int, label: str | None = None) -> Mesh:
     """A shape-only copy of ``mesh`` with at most ``max_faces`` faces (quadric decimation,
     ``fast-simplification`` through trimesh; no colours or texture): for renders where only the geometry

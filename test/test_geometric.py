@@ -224,8 +224,13 @@ def test_estimate_and_track_are_batched_and_never_render(bundled, monkeypatch):
     from megapose_core.inference import geometric
     ex, est = bundled
     assert est._renderer is None
-    observed, aligned = [], []
+    observed, aligned, verified = [], [], []
     original_observe, original_align = geometric.observe_view_points, geometric.align_points_to_depth
+    original_verify = geometric.verify
+
+    def verify(samples, *args, **kwargs):
+        verified.append(samples.points.shape[0])
+        return original_verify(samples, *args, **kwargs)
 
     def observe(vp, depth, K):
         observed.append(vp.points.shape[0])
@@ -237,6 +242,7 @@ def test_estimate_and_track_are_batched_and_never_render(bundled, monkeypatch):
 
     monkeypatch.setattr(geometric, "observe_view_points", observe)
     monkeypatch.setattr(geometric, "align_points_to_depth", align)
+    monkeypatch.setattr(geometric, "verify", verify)
     objs = ex.frames[0]["objects"]
     s = est.settings
     results = est.estimate(ex.frame_rgb(0), ex.K, [Detection(o["label"], tuple(o["bbox_obj"])) for o in objs],
@@ -245,7 +251,8 @@ def test_estimate_and_track_are_batched_and_never_render(bundled, monkeypatch):
     D = len(objs)
     assert observed[0] == D * 72                        # the coarse pass: all hypotheses of all detections
     assert aligned == [D * s.n_pose_hypotheses] + [D * s.n_finalists] * (s.n_refiner_iterations - 1)
-    observed.clear(), aligned.clear()
+    assert verified == [D * s.n_finalists]              # the finalists of all detections, verified together
+    observed.clear(), aligned.clear(), verified.clear()
     est.track(ex.frame_rgb(1), ex.K, [(r.label, r.TCO) for r in results], depth=ex.frame_depth(1), n_refiner_iterations=2)
-    assert aligned == [D, D] and observed == [D]
+    assert aligned == [D, D] and verified == [D]
     assert est._renderer is None

@@ -1,4 +1,5 @@
-"""Scores from sparse viewpoint points (``megapose_core.inference.sparse_scores``) on the bundled example:
+"""Scores from sparse viewpoint points on the bundled example (the coarse score of
+``megapose_core.inference.sparse_scores`` and the tracking step's verification of the same points):
 high at the true poses, low for a lost object (free space), an occluded one (a wall in front) or a pose
 off by a few centimetres; the box factor of the coarse score."""
 import numpy as np
@@ -6,8 +7,10 @@ import pytest
 import torch
 
 from megapose_core.examples import bundled_example
-from megapose_core.inference.sparse_scores import coarse_scores, observe_view_points, tracking_scores, visible_boxes
+from megapose_core.inference.pose_samples import samples_from_view_points
+from megapose_core.inference.sparse_scores import coarse_scores, observe_view_points, visible_boxes
 from megapose_core.inference.sparse_viewpoints import SparseViewpointSet
+from megapose_core.inference.verification import VerificationSettings, observation, verify
 from megapose_core.meshes import MeshDatabase
 
 
@@ -33,10 +36,18 @@ def _observe(scene, T, depth):
                                torch.tensor(ex.K, dtype=torch.float32))
 
 
+def _track_scores(scene, T, depth):
+    """[B] the tracking step's score (verification, no box term) of poses T in the frame's colours and ``depth``."""
+    ex, vs, idx, _, _ = scene
+    K = torch.tensor(ex.K, dtype=torch.float32)
+    samples = samples_from_view_points(vs.view_points(idx, T), K, vs.label_has_colors(idx))
+    return verify(samples, observation(depth, ex.frame_rgb(0), ex.K), None, VerificationSettings(depth_tau=0.01)).score
+
+
 def test_true_poses_score_high_and_their_boxes_match(scene):
     ex, _, _, T, boxes = scene
     obs = _observe(scene, T, ex.frame_depth(0))
-    assert (tracking_scores(obs, 0.01) > 0.9).all()
+    assert (_track_scores(scene, T, ex.frame_depth(0)) > 0.6).all()
     assert (coarse_scores(obs, 0.01, boxes) > 0.85).all()
     assert (visible_boxes(obs, 0.01) - boxes).abs().max() <= 3.0        # pixels
 
@@ -44,13 +55,13 @@ def test_true_poses_score_high_and_their_boxes_match(scene):
 def test_lost_occluded_or_offset_objects_score_low(scene):
     ex, _, _, T, boxes = scene
     depth = ex.frame_depth(0)
-    far = _observe(scene, T, np.full_like(depth, 3.0))                  # the objects gone: a wall behind
-    assert (tracking_scores(far, 0.01) < 0.05).all()
-    wall = _observe(scene, T, np.full_like(depth, float(T[:, 2, 3].min()) - 0.15))   # a wall in front of them
-    assert (tracking_scores(wall, 0.01) == 0).all()
+    far = np.full_like(depth, 3.0)                                      # the objects gone: a wall behind
+    assert (_track_scores(scene, T, far) < 0.05).all()
+    wall = np.full_like(depth, float(T[:, 2, 3].min()) - 0.15)          # a wall in front of them
+    assert (_track_scores(scene, T, wall) == 0).all()
     moved = T.clone()
     moved[:, 2, 3] -= 0.03                                              # 3 cm towards the camera
-    assert (tracking_scores(_observe(scene, moved, depth), 0.01) < 0.2).all()
+    assert (_track_scores(scene, moved, depth) < 0.2).all()
 
 
 def test_coarse_score_falls_with_the_box(scene):

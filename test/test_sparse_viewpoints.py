@@ -110,12 +110,18 @@ def test_points_and_contours_match_renders(mesh, model):
 def test_colours_follow_the_mesh(mesh, model):
     assert mesh.vertex_colors is not None or mesh.texture is not None
     assert model.colors is not None and model.colors.dtype == np.uint8 and model.colors.shape == model.points.shape
-    # A one-colour copy of the mesh gives that colour everywhere; a mesh without colour gives none.
+    # A two-colour copy of the mesh gives those colours (and blends of them along the faces between); a
+    # one-colour copy (a CAD default, or trimesh's grey stand-in for a missing texture file) and a mesh
+    # without colour give none: no colour evidence.
     import dataclasses
+    two = np.tile(np.array([[200, 10, 30, 255]], np.uint8), (len(mesh.vertices), 1))
+    two[mesh.vertices[:, 0] > np.median(mesh.vertices[:, 0])] = (20, 40, 220, 255)
+    settings = sv.ViewpointSettings(sphere_subdivisions=0, n_points=64, n_contour=16, n_dense=5000)
+    colors = sv.build_viewpoint_model(dataclasses.replace(mesh, vertex_colors=two, uv=None, texture=None), settings).colors
+    assert colors is not None and colors[..., 1].max() <= 40 and (colors[..., 0] == 200).any() and (colors[..., 2] == 220).any()
     red = dataclasses.replace(mesh, vertex_colors=np.tile(np.array([[200, 10, 30, 255]], np.uint8), (len(mesh.vertices), 1)),
                               uv=None, texture=None)
-    settings = sv.ViewpointSettings(sphere_subdivisions=0, n_points=64, n_contour=16, n_dense=5000)
-    assert (sv.build_viewpoint_model(red, settings).colors == [200, 10, 30]).all()
+    assert sv.build_viewpoint_model(red, settings).colors is None
     grey = dataclasses.replace(mesh, vertex_colors=None, uv=None, texture=None)
     assert sv.build_viewpoint_model(grey, settings).colors is None
 

@@ -3,7 +3,7 @@ from an RGB-D camera with no learned weights, and no rendering at run time.
 
 Each mesh has a precomputed sparse viewpoint model (:mod:`.sparse_viewpoints`, built once when the meshes
 load and cached on disk): for 642 viewpoints around the object, 512 visible surface points with normals
-(and colours) and 64 points on the silhouette outline. Every stage takes, for each pose, the points of the
+(and colours) and 128 points on the silhouette outline. Every stage takes, for each pose, the points of the
 viewpoint nearest to it, moved into the camera frame, and reads the depth image under them.
 
 Full estimate (every detection of an image in one batch):
@@ -19,14 +19,18 @@ Full estimate (every detection of an image in one batch):
    of the visible points' box with the detection box.
 3. **Refine**: the best ``n_pose_hypotheses`` get one round of point-to-plane ICP on the depth image
    (:mod:`.sparse_icp`, all hypotheses of all detections in one batch) and are rescored; the best
-   ``n_finalists`` get the remaining rounds, are rescored, and the best is kept. A round re-picks each
-   pose's nearest viewpoint. ``final_render_check`` adds one render-based ICP round and score on the
+   ``n_finalists`` get the remaining rounds and are rescored. A round re-picks each pose's nearest
+   viewpoint. ``final_render_check`` adds one render-based ICP round and score on the
    kept pose (the former method; off by default: it is not more accurate, docs/geometric_model.md).
 
+4. **Score**: the finalists are verified against the frame (:mod:`.verification`: depth agreement, box
+   coverage, depth jumps across the outline, mesh colours) from the points of their nearest viewpoints
+   (:func:`.pose_samples.samples_from_view_points`); the best verified one is kept, with that score.
+
 Tracking step (all tracked objects of a frame in one batch): rounds of sparse ICP from the previous
-poses onto the new depth image, then the depth agreement of the same points
-(:func:`.sparse_scores.tracking_scores`; no box term: the tracker compares boxes itself). Scores are in
-[0, 1] like the network's. The renderer is created only if something asks for it (overlays, markers, the
+poses onto the new depth image, then the same verification of the same points (no box term: the tracker
+compares boxes itself), so that a track that slides onto the table loses its score. Scores are in [0, 1]
+like the network's; 0.3 (the node's ``score_threshold``) separates confirmed poses from unconfirmed ones. The renderer is created only if something asks for it (overlays, markers, the
 optional render check).
 """
 from __future__ import annotations
@@ -44,12 +48,14 @@ from ..geometry.camera import Z_MIN, K_crop_resize, check_K
 from ..geometry.transforms import normalize_T
 from ..hypotheses import DEFAULT_SO3_GRID_SIZE, load_so3_grid, poses_from_boxes_autodepth
 from ..meshes import MeshDatabase, simplified_mesh
-from .depth_agreement import box_iou, depth_agreement, depth_shift, masked_boxes
-from .projective_icp import align_to_depth, observed_at, surface_from_depth
+from .depth_agreement import depth_shift
+from .projective_icp import align_to_depth, surface_from_depth
 from .results import Detection, PoseEstimate, check_detection, check_previous_poses
 from .sparse_icp import align_points_to_depth
-from .sparse_scores import coarse_scores, observe_view_points, tracking_scores
+from .pose_samples import samples_from_view_points
+from .sparse_scores import coarse_scores, observe_view_points
 from .sparse_viewpoints import SparseViewpointSet, ViewpointSettings
+from .verification import Observation, Verification, VerificationSettings, observation, verify
 
 MODEL_NAME = "geometric"
 N_POINTS = 2000   # mesh samples for the front-depth placement and the projected boxes
@@ -88,10 +94,6 @@ class GeometricSettings:
         viewpoint_cache_dir: folder of their cache (None: ``$MEGAPOSE_CACHE_DIR`` or ~/.cache/megapose_ros;
             False: build every time, keep nothing on disk).
         final_render_check: after the sparse rounds, one render-based ICP round and score of the kept pose.
-        estimate_point_stride: a full estimate (coarse score, ICP, final score) reads every n-th surface
-            point of a view (256 of 512: half the work); tracking reads all of them. On LM-O image 3, ICP
-            from the GT pose of the half-occluded egg box with all 512 drifted 28 mm away (5 mm with 256):
-            an unlucky sample, not a rule, and the reason for this default.
     """
 
     so3_grid_size: int = DEFAULT_SO3_GRID_SIZE
@@ -110,7 +112,6 @@ class GeometricSettings:
     viewpoints: ViewpointSettings = dataclasses.field(default_factory=ViewpointSettings)
     viewpoint_cache_dir: str | Path | bool | None = None
     final_render_check: bool = False
-    estimate_point_stride: int = 2
 
 
 @dataclasses.dataclass
@@ -155,6 +156,7 @@ class GeometricPoseEstimator:
         self.viewpoints = SparseViewpointSet.for_meshes([mesh_db[label] for label in mesh_db.labels],
                                                         self.settings.viewpoints, self.settings.viewpoint_cache_dir)
         self.viewpoint_load_s = time.perf_counter() - t
+        self.verification_settings = VerificationSettings(depth_tau=self.settings.score_tau)
 
     @property
     def renderer(self):
@@ -296,8 +298,7 @@ class GeometricPoseEstimator:
                 depth_t: torch.Tensor, K_t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Scores [N] and depth-corrected poses [N, 4, 4] of hypotheses TCO [N, 4, 4] of objects
         ``label_idx`` [N] for detection boxes [N, 4] (clipped to the image), coarse bands ``tau`` [N]."""
-        vp = self.viewpoints.view_points(label_idx, TCO).every(self.settings.estimate_point_stride)
-        obs = observe_view_points(vp, depth_t, K_t)
+        obs = observe_view_points(self.viewpoints.view_points(label_idx, TCO), depth_t, K_t)
         shift = depth_shift(obs.z, obs.observed, window=(2 * tau).clamp_min(0.02))
         scores = coarse_scores(obs.shifted(shift), tau, boxes)
         TCO = TCO.clone()
@@ -306,14 +307,13 @@ class GeometricPoseEstimator:
         return scores, TCO
 
     def _refine_sparse(self, label_idx: torch.Tensor, TCO: torch.Tensor, depth_t: torch.Tensor, K_t: torch.Tensor,
-                       n_rounds: int, first_gate: torch.Tensor | float, n_iterations: int, stride: int = 1
-                       ) -> torch.Tensor:
-        """Rounds of sparse ICP (nearest viewpoint's points, every ``stride``-th, then Gauss-Newton on the depth
-        image) for poses TCO [B, 4, 4]; each round re-picks the viewpoint. Returns the poses [B, 4, 4] float64."""
+                       n_rounds: int, first_gate: torch.Tensor | float, n_iterations: int) -> torch.Tensor:
+        """Rounds of sparse ICP (nearest viewpoint's points, then Gauss-Newton on the depth image) for poses
+        TCO [B, 4, 4]; each round re-picks the viewpoint. Returns the poses [B, 4, 4] float64."""
         s = self.settings
         TCO = TCO.double().clone()
         for round_index in range(n_rounds):
-            vp = self.viewpoints.view_points(label_idx, TCO).every(stride)
+            vp = self.viewpoints.view_points(label_idx, TCO)
             gate0 = first_gate if round_index == 0 else max(2 * s.score_tau, 0.02)
             result = align_points_to_depth(vp.points, vp.normals, vp.valid, depth_t, K_t, gate_start=gate0,
                                            gate_end=s.score_tau / 2, n_iterations=n_iterations)
@@ -323,8 +323,7 @@ class GeometricPoseEstimator:
     def _estimate_scores(self, label_idx: torch.Tensor, TCO: torch.Tensor, boxes: torch.Tensor,
                          depth_t: torch.Tensor, K_t: torch.Tensor) -> torch.Tensor:
         """[B] score of refined estimates: the coarse score's rule at the final band ``score_tau``."""
-        vp = self.viewpoints.view_points(label_idx, TCO.float()).every(self.settings.estimate_point_stride)
-        obs = observe_view_points(vp, depth_t, K_t)
+        obs = observe_view_points(self.viewpoints.view_points(label_idx, TCO.float()), depth_t, K_t)
         return coarse_scores(obs, self.settings.score_tau, boxes)
 
     def _refine(self, labels: Sequence[str], TCO: torch.Tensor, crops: Sequence[_Crop], depth: np.ndarray,
@@ -348,23 +347,13 @@ class GeometricPoseEstimator:
                 moved[b] = samples.moved(result.T)
         return TCO, moved
 
-    def _final_scores(self, moved, depth: np.ndarray, K: np.ndarray, boxes: torch.Tensor | None) -> torch.Tensor:
-        """[B] score of each pose from its moved surface samples: depth agreement (× visible-box IoU with
-        ``boxes`` [B, 4] when given)."""
-        s = self.settings
-        scores = torch.zeros(len(moved))
-        for b, samples in enumerate(moved):
-            if samples is None or len(samples.points) == 0:
-                continue
-            observed, u, v = observed_at(samples.points, depth, K)
-            agreement = depth_agreement(torch.from_numpy(samples.points[:, 2])[None],
-                                        torch.from_numpy(observed)[None], s.score_tau)
-            score = agreement.score[0]
-            if boxes is not None:
-                vis_box = masked_boxes(agreement.visible, torch.from_numpy(u)[None], torch.from_numpy(v)[None])
-                score = score * box_iou(vis_box, boxes[b][None])[0]
-            scores[b] = float(score)
-        return scores
+    def _verify(self, label_idx: torch.Tensor, TCO: torch.Tensor, obs: Observation,
+                boxes: torch.Tensor | None) -> Verification:
+        """:func:`~.verification.verify` of poses TCO [B, 4, 4] of objects ``label_idx`` [B] from the points of
+        their nearest viewpoints (no render); ``boxes`` [B, 4] detection boxes, or None (tracking)."""
+        vp = self.viewpoints.view_points(label_idx, TCO.float())
+        samples = samples_from_view_points(vp, obs.K, self.viewpoints.label_has_colors(label_idx))
+        return verify(samples, obs, boxes, self.verification_settings)
 
     def _grid(self, n: int) -> torch.Tensor:
         if n not in self._grids:
@@ -378,14 +367,14 @@ class GeometricPoseEstimator:
         """Full estimate of every detection of one image, all detections in one batch (module docstring).
 
         Args:
-            rgb: [H, W, 3] (only its size is used). K: [3, 3]. depth: [H, W] metres (0 / NaN = missing),
-                required. detections: :class:`Detection` or (label, box[, score]) tuples.
+            rgb: [H, W, 3] uint8 (its colours feed the score's colour term). K: [3, 3]. depth: [H, W]
+                metres (0 / NaN = missing), required. detections: :class:`Detection` or (label, box[, score]) tuples.
             n_refiner_iterations: ICP rounds (default ``settings.n_refiner_iterations``).
 
         Returns:
-            one :class:`PoseEstimate` per detection; ``score`` = final depth agreement × visible-box IoU,
-            ``coarse_score`` = the coarse score of the kept hypothesis; ``timings`` (seconds, shared by the
-            detections of the call) "coarse", "refiner", "total".
+            one :class:`PoseEstimate` per detection; ``score`` = the verification score of the kept pose
+            (its terms in ``verification``), ``coarse_score`` = the coarse score of the kept hypothesis;
+            ``timings`` (seconds, shared by the detections of the call) "coarse", "refiner", "scoring", "total".
 
         Raises:
             DepthRequired: no depth. ValueError: bad image, K or depth size.
@@ -436,7 +425,7 @@ class GeometricPoseEstimator:
         if n_rounds > 0:
             gate0 = (2 * tau).clamp_min(0.02).double().repeat_interleave(k)
             TCO_k = self._refine_sparse(label_idx.repeat_interleave(k), TCO_k.reshape(-1, 4, 4), depth_t, K_t, 1,
-                                        gate0, s.icp_iterations, s.estimate_point_stride)
+                                        gate0, s.icp_iterations)
             final = self._estimate_scores(label_idx.repeat_interleave(k), TCO_k, boxes.repeat_interleave(k, 0),
                                           depth_t, K_t).reshape(D, k)
             n_final = max(1, min(s.n_finalists, k))
@@ -446,19 +435,28 @@ class GeometricPoseEstimator:
             final = torch.gather(final, 1, best_k)
             if n_rounds > 1:
                 TCO_k = self._refine_sparse(label_idx.repeat_interleave(n_final), TCO_k.reshape(-1, 4, 4), depth_t,
-                                            K_t, n_rounds - 1, max(2 * s.score_tau, 0.02), s.icp_iterations,
-                                            s.estimate_point_stride)
+                                            K_t, n_rounds - 1, max(2 * s.score_tau, 0.02), s.icp_iterations)
                 final = self._estimate_scores(label_idx.repeat_interleave(n_final), TCO_k,
                                               boxes.repeat_interleave(n_final, 0), depth_t, K_t).reshape(D, n_final)
             TCO_k = TCO_k.reshape(D, -1, 4, 4)
-        best = torch.sort(final, dim=1, descending=True, stable=True).indices[:, 0]                      # [D]
+        t_refine = time.perf_counter() - t
+
+        # Score: every finalist is verified (outline and colour tell apart poses that the depth cannot, e.g.
+        # a box turned by 180°) and the best verified one is kept (ties: the better depth score).
+        t = time.perf_counter()
+        obs = observation(depth, rgb, K)
+        n = TCO_k.shape[1]
+        checked = self._verify(label_idx.repeat_interleave(n), TCO_k.reshape(-1, 4, 4), obs,
+                               boxes.repeat_interleave(n, 0))
+        ranked = checked.score.reshape(D, n).double() + 1e-6 * final.double()
+        best = torch.sort(ranked, dim=1, descending=True, stable=True).indices[:, 0]                    # [D]
         rows = torch.arange(D)
-        TCO_best, score_best = TCO_k[rows, best], final[rows, best]
+        TCO_best, pick = TCO_k[rows, best], rows * n + best
         if s.final_render_check and n_rounds > 0:
             crops = [self._crop(dets[i].box, K) for i in keep]
-            TCO_best, moved = self._refine(labels, TCO_best, crops, depth, K, 1, max(2 * s.score_tau, 0.02))
-            score_best = self._final_scores(moved, depth, K, boxes)
-        t_refine = time.perf_counter() - t
+            TCO_best, _ = self._refine(labels, TCO_best, crops, depth, K, 1, max(2 * s.score_tau, 0.02))
+            checked, pick = self._verify(label_idx, TCO_best, obs, boxes), rows
+        t_scoring = time.perf_counter() - t
         total = time.perf_counter() - t0
         for j, i in enumerate(keep):
             r = results[i]
@@ -466,9 +464,10 @@ class GeometricPoseEstimator:
                 r.error = "no pose hypothesis agrees with the depth in the box"
                 continue
             r.TCO = normalize_T(TCO_best[j].double()).numpy()
-            r.score = float(score_best[j])
+            r.score = float(checked.score[pick[j]])
+            r.verification = checked.terms(int(pick[j]))
             r.coarse_score = float(scores[j, top[j, best[j]]])
-            r.timings = {"coarse": t_coarse, "refiner": t_refine, "total": total}
+            r.timings = {"coarse": t_coarse, "refiner": t_refine, "scoring": t_scoring, "total": total}
         return results
 
     def track(self, rgb: np.ndarray, K: np.ndarray, previous: Iterable[tuple[str, np.ndarray]],
@@ -483,7 +482,8 @@ class GeometricPoseEstimator:
             rescore: unused (the score always comes from the refined pose).
 
         Returns:
-            one :class:`PoseEstimate` per object; ``score`` = depth agreement of the refined pose, ``box`` =
+            one :class:`PoseEstimate` per object; ``score`` = the verification score of the refined pose (no
+            box term; its terms in ``verification``), ``box`` =
             the box of its projected silhouette (outline and surface points of its viewpoint).
         """
         t0 = time.perf_counter()
@@ -501,14 +501,16 @@ class GeometricPoseEstimator:
                                       s.track_icp_iterations)
         t_refine = time.perf_counter() - t0
         t = time.perf_counter()
-        vp = self.viewpoints.view_points(label_idx, refined)
-        scores = tracking_scores(observe_view_points(vp, depth_t, K_t), s.score_tau)
+        vp = self.viewpoints.view_points(label_idx, refined.float())
+        checked = verify(samples_from_view_points(vp, K_t, self.viewpoints.label_has_colors(label_idx)),
+                         observation(depth, rgb, K), None, self.verification_settings)
         new_boxes = _outline_boxes(vp, K_t)
         total = time.perf_counter() - t0
         for j, i in enumerate(keep):
             r = results[i]
             r.TCO = normalize_T(refined[j].double()).numpy()
-            r.score = r.coarse_score = float(scores[j])
+            r.score = r.coarse_score = float(checked.score[j])
+            r.verification = checked.terms(j)
             r.box = tuple(float(v) for v in new_boxes[j])
             r.timings = {"refiner": t_refine, "scoring": time.perf_counter() - t, "total": total}
         return results

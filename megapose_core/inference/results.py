@@ -34,6 +34,7 @@ class PoseEstimate:
         timings: seconds per stage.
         error: None, or why this detection was skipped.
         icp: None, or the ICP outcome ("accepted", "rejected: ...").
+        verification: None, or the terms of the ``geometric`` model's score (:mod:`.verification`).
     """
 
     label: str
@@ -44,6 +45,7 @@ class PoseEstimate:
     timings: dict = dataclasses.field(default_factory=dict)
     error: str | None = None
     icp: str | None = None
+    verification: dict | None = None
 
     @property
     def ok(self) -> bool:

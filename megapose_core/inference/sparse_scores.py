@@ -2,9 +2,8 @@
 
 :func:`observe_view_points` reads the depth image under the surface and contour points of a batch of
 poses once; :func:`coarse_scores` (a full estimate's hypotheses: depth agreement × IoU of the visible
-outline's box with the detection box) and :func:`tracking_scores` (a tracked object: depth agreement
-only, the tracker compares boxes itself) turn those readings into scores in [0, 1]. Each score is one
-function, so that another verification (e.g. colour or contour terms) can replace it.
+outline's box with the detection box) turns those readings into scores in [0, 1]. The published score
+of a kept or tracked pose is the fuller :mod:`.verification` of the same points.
 
 Depth agreement of the surface points is :func:`.depth_agreement.depth_agreement`: a point on observed
 depth counts for, a point in front of space the sensor saw as free counts against, an occluded point
@@ -72,8 +71,3 @@ def coarse_scores(obs: ObservedViewPoints, tau: torch.Tensor | float, boxes: tor
     the image)."""
     agreement = depth_agreement(obs.z, obs.observed, tau)
     return agreement.score * box_iou(visible_boxes(obs, tau), boxes)
-
-
-def tracking_scores(obs: ObservedViewPoints, tau: torch.Tensor | float) -> torch.Tensor:
-    """[B] score of tracked objects at their refined poses: depth agreement of the surface points."""
-    return depth_agreement(obs.z, obs.observed, tau).score

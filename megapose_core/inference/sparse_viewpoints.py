@@ -27,9 +27,9 @@ import numpy as np
 import torch
 import trimesh
 
-from ..meshes import Mesh
+from ..meshes import Mesh, has_varying_colors
 
-BUILD_VERSION = 3                    # bump when the build changes what it stores
+BUILD_VERSION = 4                    # bump when the build changes what it stores
 CACHE_ENV = "MEGAPOSE_CACHE_DIR"     # cache folder override (else $XDG_CACHE_HOME/megapose_ros, ~/.cache/...)
 
 
@@ -41,16 +41,20 @@ class ViewpointSettings:
         sphere_subdivisions: icosphere subdivisions of the viewpoints (3: 642 views, ~8° apart).
         n_points: surface points per view (256 let a tracked object that the image border cuts slide along
             it on the bundled example; 512 do not). n_contour: contour points per view.
-        n_dense: surface samples splatted into the per-view depth buffers.
-        grid_size: depth-buffer cells across the object's bounding sphere.
+        n_dense: surface samples splatted into the per-view depth buffers (enough to fill the grid).
+        grid_size: depth-buffer cells across the object's bounding sphere. The outline term of the score
+            (:mod:`.verification`) reads the depth a few pixels either side of the contour points, so they
+            must sit on the silhouette: with 64 cells (and 64 contour points) a right pose of the
+            half-occluded LM-O egg box and a wrong one on the floor both scored 0.32 on LM-O image 3; with
+            96 cells and 128 points the right poses score ≥ 0.58 and the wrong ones ≤ 0.09.
         chunk: views per numpy pass (memory bound).
     """
 
     sphere_subdivisions: int = 3
     n_points: int = 512
-    n_contour: int = 64
-    n_dense: int = 40000
-    grid_size: int = 64
+    n_contour: int = 128
+    n_dense: int = 90000
+    grid_size: int = 96
     chunk: int = 32
 
 
@@ -61,7 +65,7 @@ class SparseViewpointModel:
     Attributes:
         view_directions: [V, 3] unit, object origin → camera.
         points: [V, P, 3] visible surface points. normals: [V, P, 3] unit outward normals.
-        colors: [V, P, 3] uint8 RGB, or None (the mesh has no colour).
+        colors: [V, P, 3] uint8 RGB, or None (the mesh has no colours that vary: ``has_varying_colors``).
         point_valid: [V, P] bool (views that see fewer than P cells repeat points marked invalid).
         contour_points: [V, C, 3] points on the silhouette outline.
         contour_directions: [V, C, 3] unit outward directions in the view's image plane.
@@ -128,7 +132,9 @@ def _surface_samples(mesh: Mesh, n: int) -> tuple[np.ndarray, np.ndarray, np.nda
     normals = np.where(((normals * face_normals).sum(1) > 0.3)[:, None], normals, face_normals)
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
     colors = None
-    if mesh.vertex_colors is not None:
+    if not has_varying_colors(mesh):
+        pass
+    elif mesh.vertex_colors is not None:
         colors = (mesh.vertex_colors[corners, :3].astype(np.float64) * bary[:, :, None]).sum(1) / 255
     elif mesh.uv is not None and mesh.texture is not None:
         uv = (mesh.uv[corners].astype(np.float64) * bary[:, :, None]).sum(1)
@@ -152,7 +158,7 @@ def _spread(indices: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def build_viewpoint_model(mesh: Mesh, settings: ViewpointSettings = ViewpointSettings()) -> SparseViewpointModel:
-    """Build the sparse viewpoint model of ``mesh`` (module docstring); ~1–3 s for an LM-O mesh."""
+    """Build the sparse viewpoint model of ``mesh`` (module docstring); ~3.5 s for an LM-O mesh (2-core AVX2 CPU), 11 MB."""
     s = settings
     dirs = geodesic_view_directions(s.sphere_subdivisions)
     e1, e2 = _view_bases(dirs)
@@ -316,9 +322,13 @@ class SparseViewpointSet:
         camera = -np.einsum("bji,bj->bi", T[:, :3, :3], T[:, :3, 3])             # −Rᵀ t [B, 3]
         return np.einsum("bvk,bk->bv", self.view_directions[li], camera).argmax(1)
 
+    def label_has_colors(self, label_idx: torch.Tensor) -> torch.Tensor:
+        """[B] bool: whether the mesh of each of ``label_idx`` [B] has colours (else its view points carry grey)."""
+        return torch.from_numpy(self.has_colors[label_idx.numpy()])
+
     def view_points(self, label_idx: torch.Tensor, TCO: torch.Tensor) -> "ViewPoints":
         """The points of the nearest viewpoint of each pose, moved into the camera frame by TCO [B, 4, 4]
-        (float32 results)."""
+        (float32 results; ``colors`` grey for meshes without colours: :meth:`label_has_colors`)."""
         li, T = label_idx.numpy(), TCO.double().numpy()
         view = self._nearest(li, T)
         Rt = T[:, :3, :3].transpose(0, 2, 1).astype(np.float32)
@@ -327,7 +337,7 @@ class SparseViewpointSet:
         return ViewPoints(
             points=tensor(self.points[li, view] @ Rt + t), normals=tensor(self.normals[li, view] @ Rt),
             valid=tensor(self.point_valid[li, view]),
-            colors=tensor(self.colors[li, view].astype(np.float32) / 255) if bool(self.has_colors[li].all()) else None,
+            colors=tensor(self.colors[li, view].astype(np.float32) / 255),
             contour_points=tensor(self.contour_points[li, view] @ Rt + t),
             contour_directions=tensor(self.contour_directions[li, view] @ Rt),
             contour_valid=tensor(self.contour_valid[li, view]), view=tensor(view))
@@ -336,7 +346,7 @@ class SparseViewpointSet:
 @dataclasses.dataclass
 class ViewPoints:
     """Sparse points of B objects at their poses, camera frame: ``points``, ``normals`` [B, P, 3], ``valid``
-    [B, P], ``colors`` [B, P, 3] in [0, 1] or None, ``contour_points``, ``contour_directions`` [B, C, 3] (the outward
+    [B, P], ``colors`` [B, P, 3] in [0, 1] (grey where the mesh has none) or None, ``contour_points``, ``contour_directions`` [B, C, 3] (the outward
     image-plane direction is ``contour_directions[..., :2]`` normalised, near the optical axis),
     ``contour_valid`` [B, C], ``view`` [B] indices."""
 
@@ -348,12 +358,3 @@ class ViewPoints:
     contour_directions: torch.Tensor
     contour_valid: torch.Tensor
     view: torch.Tensor
-
-    def every(self, stride: int) -> "ViewPoints":
-        """Every ``stride``-th surface point (still spread over the view: they are stored in image order);
-        the contour points unchanged."""
-        if stride <= 1:
-            return self
-        return dataclasses.replace(self, points=self.points[:, ::stride], normals=self.normals[:, ::stride],
-                                   valid=self.valid[:, ::stride],
-                                   colors=None if self.colors is None else self.colors[:, ::stride])
