@@ -104,7 +104,7 @@
     # Publish each tracked object to MoveIt's planning scene: moveit_msgs/CollisionObject on
     # /collision_object (reliable), id = <tf_prefix><label>[_n], header = the image's, the mesh decimated
     # to at most 1000 triangles (metres); ADD on first sight, MOVE while tracked, REMOVE when the track is
-    # lost, on ~/reset and at shutdown.
+    # lost, on ~/reset and on the lifecycle cleanup.
     publish_collision_objects: false
     # Torch CPU threads (0 = torch default).
     num_threads: 0
