@@ -37,7 +37,7 @@ def test_node_benchmark_short_run(tmp_path, monkeypatch):
     assert r["rss_anon_mb_end"] + r["rss_shmem_mb_end"] < r["rss_mb_end"], r
     # skipped stale frames are part of the dropped ones (never more than 1 in 2 in a row: see StaleFrameGate)
     assert r["skip_stale_frames"] is True and 0 <= r["node_frames_skipped_stale"] <= r["dropped_frames"], r
-    assert "first_pose_s" not in r
+    assert r["first_pose_s"] is None and r["all_objects_s"] is None and r["first_pose_skipped"] == "--skip-first-pose", r
 
 
 @pytest.mark.timeout(240)

@@ -74,6 +74,11 @@ def test_node_publishes_object_frames_on_tf(tmp_path):
         executor.add_node(listener)
         with PoseNodeClient(domain, reliable=True, use_depth=True) as client:
             assert client.wait_ready(90) == "ready", node.log_text()[-2000:]
+            # /tf is volatile: frames sent before the listener has discovered the node's publisher are lost
+            # to it (a busy machine discovers slowly).
+            deadline = time.monotonic() + 30
+            while listener.count_publishers("/tf") < 1 and time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.1)
             stamps = []
             for i in range(2):
                 stamp = (1_700_000_000 + i) * 1_000_000_000
