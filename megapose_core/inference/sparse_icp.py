@@ -23,6 +23,8 @@ MIN_ITERATIONS = 3             # before a negligible step may end an object's it
 CONVERGED_RAD = 2e-4           # a step below this rotation (~0.01°) and ...
 CONVERGED_M = 1e-4             # ... this translation (0.1 mm) is negligible
 MAX_STEP_RAD = math.radians(10.0)   # largest rotation of one Gauss-Newton step
+NORMAL_STEP_PX = 2             # pixel step of the observed surface normal's finite differences
+NORMAL_MIN_COS = 0.7            # a match whose observed surface normal is further than ~45° from the model normal is dropped
 
 
 @dataclasses.dataclass
@@ -64,6 +66,26 @@ def _observe(points: np.ndarray, depth: np.ndarray, K: np.ndarray
     o = depth[vi, ui].astype(np.float64)
     good = inside & np.isfinite(o) & (o > 0)
     return np.where(good, o, 0.0), ui, vi, inside
+
+
+def _observed_normal_agrees(u: np.ndarray, v: np.ndarray, o: np.ndarray, n: np.ndarray, depth: np.ndarray,
+                            K: np.ndarray) -> np.ndarray:
+    """[B, N] bool: the observed surface at pixels (u, v) [B, N] (depth ``o``), its normal from the depth
+    NORMAL_STEP_PX to the right and below, faces like the model normal ``n`` [B, N, 3] (cosine ≥
+    NORMAL_MIN_COS); True where the neighbours have no depth (no evidence against)."""
+    H, W = depth.shape
+    s = NORMAL_STEP_PX
+    ur, vd = np.minimum(u + s, W - 1), np.minimum(v + s, H - 1)
+    o_r, o_d = depth[v, ur].astype(np.float64), depth[vd, u].astype(np.float64)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    q = np.stack(((u - cx) * o / fx, (v - cy) * o / fy, o), -1)
+    qr = np.stack(((ur - cx) * o_r / fx, (v - cy) * o_r / fy, o_r), -1)
+    qd = np.stack(((u - cx) * o_d / fx, (vd - cy) * o_d / fy, o_d), -1)
+    m = _cross(qd - q, qr - q)                          # points towards the camera for a visible surface
+    norm = np.sqrt((m * m).sum(-1))
+    known = (o_r > 0) & (o_d > 0) & np.isfinite(o_r) & np.isfinite(o_d) & (norm > 0)
+    cos = (m * n).sum(-1) / np.maximum(norm, 1e-12)
+    return ~known | (cos >= NORMAL_MIN_COS)
 
 
 def twist_to_T(x: np.ndarray) -> np.ndarray:
@@ -143,6 +165,8 @@ def align_points_to_depth(points: torch.Tensor, normals: torch.Tensor, valid: to
         n = n0 @ R.transpose(0, 2, 1)
         o, u, v, _ = _observe(p, depth_np, K_np)
         match = use & (o > 0) & (np.abs(o - p[..., 2]) < gate[:, None])
+        if NORMAL_MIN_COS > -1:
+            match &= _observed_normal_agrees(u, v, o, n, depth_np, K_np)
         counts = match.sum(1)
         n_matches = np.where(running, counts, n_matches)
         running &= counts >= MIN_MATCHES
