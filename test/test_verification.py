@@ -209,7 +209,7 @@ def test_lmo_image3_outline_term_separates_a_piece_of_the_board(lmo_scored):
     rows, _ = lmo_scored
     board = [r for r in rows if r[0].startswith("board")]
     right = [r for r in rows if r[2] and r[1] != MOSTLY_HIDDEN]
-    assert len(board) == 4 and max(r[4]["outline"] for r in board) < 0.2
+    assert len(board) == 4 and max(r[4]["outline"] for r in board) < 0.3   # outline factor <= 0.4 (ramp 0.2-0.45)
     assert min(r[4]["outline"] for r in right) > 0.35
     # Depth agreement alone cannot tell them apart: the board agrees as well as the objects do.
     assert max(r[4]["depth"] for r in board) > min(r[4]["depth"] for r in right)

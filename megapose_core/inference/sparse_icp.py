@@ -20,8 +20,8 @@ import torch
 
 MIN_MATCHES = 30
 MIN_ITERATIONS = 3             # before a negligible step may end an object's iterations
-CONVERGED_RAD = 2e-4           # a step below this rotation (~0.01°) and ...
-CONVERGED_M = 1e-4             # ... this translation (0.1 mm) is negligible
+CONVERGED_RAD = 1e-3           # a step below this rotation (~0.06°) and ...
+CONVERGED_M = 3e-4             # ... this translation (0.3 mm) is negligible
 MAX_STEP_RAD = math.radians(10.0)   # largest rotation of one Gauss-Newton step
 NORMAL_STEP_PX = 2             # pixel step of the observed surface normal's finite differences
 NORMAL_MIN_COS = 0.7            # a match whose observed surface normal is further than ~45° from the model normal is dropped
