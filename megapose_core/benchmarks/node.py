@@ -105,11 +105,19 @@ def _resolve_model(model: str) -> str:
     return "default" if all((d / "checkpoint.pth.tar").is_file() for d in embedded_run_dirs()) else "random"
 
 
+def shared_dir_candidates(data: str | None) -> list:
+    """Where a shared/ data folder may be: ``--data``, ``$MEGAPOSE_SHARED_DIR``, ``shared`` beside the source
+    checkout, and ``../shared`` of the working directory (the installed copy of this module is not in the
+    checkout)."""
+    return [data, os.environ.get("MEGAPOSE_SHARED_DIR"), Path(__file__).resolve().parents[2].parent / "shared",
+            Path.cwd().parent / "shared"]
+
+
 def _lmo_frame(data: str | None):
     """(meshes_dir, rgb, depth metres, K, [(label, box)] of the objects at least 30 % visible) of LM-O image 3
     of scene 2, or None without the data."""
     import cv2
-    candidates = [data, os.environ.get("MEGAPOSE_SHARED_DIR"), Path(__file__).resolve().parents[2].parent / "shared"]
+    candidates = shared_dir_candidates(data)
     for c in candidates:
         scene = Path(c) / "data/lmo/test/000002" if c else None
         if scene is None or not (scene / "rgb/000003.png").is_file():

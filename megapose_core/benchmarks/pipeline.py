@@ -8,7 +8,6 @@ with the package.
 from __future__ import annotations
 
 import json
-import os
 import resource
 import statistics
 import time
@@ -31,7 +30,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--so3-grid-size", type=int, default=576)
     parser.add_argument("--n-refiner-iterations", type=int, default=None,
-                        help="refiner iterations (geometric: render + ICP rounds) of the full estimate (default: "
+                        help="refiner iterations (geometric: sparse ICP rounds) of the full estimate (default: "
                              "the model's, 5 for the networks)")
     parser.add_argument("--track-steps", type=int, default=30)
     parser.add_argument("--skip-estimate", action="store_true", help="only time the tracking step")
@@ -39,7 +38,8 @@ def add_arguments(parser) -> None:
 
 
 def _lmo_scene(data: str | None):
-    candidates = [data, os.environ.get("MEGAPOSE_SHARED_DIR"), Path(__file__).resolve().parents[2].parent / "shared"]
+    from .node import shared_dir_candidates
+    candidates = shared_dir_candidates(data)
     for c in candidates:
         if c and (Path(c) / "data/lmo/test/000002/rgb/000003.png").is_file():
             root = Path(c) / "data/lmo"

@@ -76,7 +76,7 @@ class GeometricSettings:
 
     Attributes:
         so3_grid_size: coarse rotations per detection (72, 576 or 4608).
-        n_pose_hypotheses: best coarse hypotheses given a first round of render + ICP.
+        n_pose_hypotheses: best coarse hypotheses given a first round of sparse ICP.
         n_finalists: best of those after rescoring, given the remaining rounds.
         n_refiner_iterations: ICP rounds of a full estimate (a tracking step takes its own count).
         crop_hw: (H, W) of the renders of the optional render check; the crop around the box has this aspect.
