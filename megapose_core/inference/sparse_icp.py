@@ -72,20 +72,25 @@ def _observed_normal_agrees(u: np.ndarray, v: np.ndarray, o: np.ndarray, n: np.n
                             K: np.ndarray) -> np.ndarray:
     """[B, N] bool: the observed surface at pixels (u, v) [B, N] (depth ``o``), its normal from the depth
     NORMAL_STEP_PX to the right and below, faces like the model normal ``n`` [B, N, 3] (cosine ≥
-    NORMAL_MIN_COS); True where the neighbours have no depth (no evidence against)."""
+    NORMAL_MIN_COS); True where the neighbours have no depth (no evidence against).
+
+    Written out per component (no stacked [B, N, 3] arrays): this runs at every ICP iteration."""
     H, W = depth.shape
     s = NORMAL_STEP_PX
     ur, vd = np.minimum(u + s, W - 1), np.minimum(v + s, H - 1)
     o_r, o_d = depth[v, ur].astype(np.float64), depth[vd, u].astype(np.float64)
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    q = np.stack(((u - cx) * o / fx, (v - cy) * o / fy, o), -1)
-    qr = np.stack(((ur - cx) * o_r / fx, (v - cy) * o_r / fy, o_r), -1)
-    qd = np.stack(((u - cx) * o_d / fx, (vd - cy) * o_d / fy, o_d), -1)
-    m = _cross(qd - q, qr - q)                          # points towards the camera for a visible surface
-    norm = np.sqrt((m * m).sum(-1))
-    known = (o_r > 0) & (o_d > 0) & np.isfinite(o_r) & np.isfinite(o_d) & (norm > 0)
-    cos = (m * n).sum(-1) / np.maximum(norm, 1e-12)
-    return ~known | (cos >= NORMAL_MIN_COS)
+    x, y = (u - cx) / fx, (v - cy) / fy
+    # a = (point below) − (point), b = (point to the right) − (point); m = a × b faces the camera.
+    ax, ay, az = x * (o_d - o), ((vd - cy) * o_d - (v - cy) * o) / fy, o_d - o
+    bx, by, bz = ((ur - cx) * o_r - (u - cx) * o) / fx, y * (o_r - o), o_r - o
+    mx, my, mz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+    dot = mx * n[..., 0] + my * n[..., 1] + mz * n[..., 2]
+    norm2 = mx * mx + my * my + mz * mz
+    known = (o_r > 0) & (o_d > 0) & (norm2 > 0)        # depth readers have set invalid values to 0 or NaN
+    known &= np.isfinite(norm2)
+    agrees = (dot > 0) & (dot * dot >= (NORMAL_MIN_COS * NORMAL_MIN_COS) * norm2)
+    return ~known | agrees
 
 
 def twist_to_T(x: np.ndarray) -> np.ndarray:
