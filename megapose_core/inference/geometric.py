@@ -457,15 +457,17 @@ class GeometricPoseEstimator:
             TCO_best, _ = self._refine(labels, TCO_best, crops, depth, K, 1, max(2 * s.score_tau, 0.02))
             checked, pick = self._verify(label_idx, TCO_best, obs, boxes), rows
         t_scoring = time.perf_counter() - t
+        TCO_out = normalize_T(TCO_best.double()).numpy()                                               # [D, 4, 4]
+        terms = checked.all_terms()
         total = time.perf_counter() - t0
         for j, i in enumerate(keep):
             r = results[i]
             if not bool(scores[j].gt(0).any()):
                 r.error = "no pose hypothesis agrees with the depth in the box"
                 continue
-            r.TCO = normalize_T(TCO_best[j].double()).numpy()
-            r.score = float(checked.score[pick[j]])
-            r.verification = checked.terms(int(pick[j]))
+            r.TCO = TCO_out[j].copy()
+            r.verification = terms[int(pick[j])]
+            r.score = r.verification["score"]
             r.coarse_score = float(scores[j, top[j, best[j]]])
             r.timings = {"coarse": t_coarse, "refiner": t_refine, "scoring": t_scoring, "total": total}
         return results
@@ -506,11 +508,13 @@ class GeometricPoseEstimator:
                          observation(depth, rgb, K), None, self.verification_settings)
         new_boxes = _outline_boxes(vp, K_t)
         total = time.perf_counter() - t0
+        TCO_out = normalize_T(refined.double()).numpy()                                                # [B, 4, 4]
+        terms = checked.all_terms()
         for j, i in enumerate(keep):
             r = results[i]
-            r.TCO = normalize_T(refined[j].double()).numpy()
-            r.score = r.coarse_score = float(checked.score[j])
-            r.verification = checked.terms(j)
+            r.TCO = TCO_out[j].copy()
+            r.verification = terms[j]
+            r.score = r.coarse_score = terms[j]["score"]
             r.box = tuple(float(v) for v in new_boxes[j])
             r.timings = {"refiner": t_refine, "scoring": time.perf_counter() - t, "total": total}
         return results

@@ -146,10 +146,16 @@ class Verification:
     score: torch.Tensor
     visible: torch.Tensor
 
+    TERMS = ("depth", "outline", "n_contour", "color", "n_color", "coverage", "measured", "score")
+
     def terms(self, b: int) -> dict:
         """The terms of pose b as plain floats (for logs and plots)."""
-        return {k: float(getattr(self, k)[b]) for k in ("depth", "outline", "n_contour", "color", "n_color",
-                                                        "coverage", "measured", "score")}
+        return self.all_terms()[b]
+
+    def all_terms(self) -> list[dict]:
+        """The terms of every pose, as plain floats: one dict per pose, the keys of :meth:`terms`."""
+        columns = [[float(x) for x in getattr(self, k).tolist()] for k in self.TERMS]
+        return [dict(zip(self.TERMS, row)) for row in zip(*columns)]
 
 
 def project(points: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -161,31 +167,36 @@ def project(points: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.
     return u, v
 
 
-def sample_image(image: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Nearest-pixel values of ``image`` [H, W] or [H, W, C] (CPU) at float pixel coordinates u, v [B, N]:
+def _project(points: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """numpy :func:`project`: u, v [B, N] of points [B, N, 3]."""
+    z = np.maximum(points[..., 2], 1e-3)
+    return K[0, 0] * points[..., 0] / z + K[0, 2], K[1, 1] * points[..., 1] / z + K[1, 2]
+
+
+def _sample(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest-pixel values of ``image`` [H, W] or [H, W, C] at float pixel coordinates u, v [B, N]:
     (values [B, N] or [B, N, C], 0 outside the image; ``inside`` [B, N] bool)."""
     H, W = image.shape[:2]
-    # No torch.round / gather here: for a few thousand values torch wakes its thread pool for them, which
-    # costs milliseconds on a busy CPU; +0.5 and truncation round every pixel inside the image.
     inside = (u > -0.5) & (u < W - 0.5) & (v > -0.5) & (v < H - 0.5)
-    ui = (u + 0.5).long().clamp(0, W - 1)
-    vi = (v + 0.5).long().clamp(0, H - 1)
-    values = torch.from_numpy(image.numpy()[vi.numpy(), ui.numpy()])
+    ui = np.clip(u + 0.5, 0, W - 1).astype(np.int64)
+    vi = np.clip(v + 0.5, 0, H - 1).astype(np.int64)
+    values = image[vi, ui]
     values[~inside] = 0
     return values, inside
 
 
-def sample_depth(depth: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`sample_image` of a depth image [H, W], with every invalid value (0, NaN, inf, negative) read
-    as 0 (no measurement)."""
-    values, inside = sample_image(depth, u, v)
-    return torch.where(torch.isfinite(values) & (values > 0), values, torch.zeros_like(values)), inside
+def _sample_depth(depth: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_sample` of a depth image [H, W] (float64 values), every invalid value (0, NaN, inf,
+    negative) read as 0 (no measurement)."""
+    values, inside = _sample(depth, u, v)
+    values = values.astype(np.float64)
+    return np.where(np.isfinite(values) & (values > 0), values, 0.0), inside
 
 
-def outline_support(samples: PoseSamples, obs: Observation, s: VerificationSettings
-                    ) -> tuple[torch.Tensor, torch.Tensor]:
+def _outline_support(points: np.ndarray, dirs: np.ndarray, valid: np.ndarray, depth: np.ndarray, K: np.ndarray,
+                     s: VerificationSettings) -> tuple[np.ndarray, np.ndarray]:
     """(fraction [B] of the confirmed outline samples across which the observed depth jumps, number [B] of
-    confirmed samples).
+    confirmed samples) of outline points [B, M, 3] with outward directions [B, M, 2], ``valid`` [B, M].
 
     An outline sample at model depth z is *confirmed* when the observed depth ``o_in`` just inside it is
     within ``contour_tau`` of z, *occluded* when it is in front (then it says nothing), and otherwise
@@ -193,63 +204,56 @@ def outline_support(samples: PoseSamples, obs: Observation, s: VerificationSetti
     outward distances, the observed depth is missing (sensors lose depth at edges), outside the image
     (the object is cut by the border: not counted), or more than ``jump`` away from ``o_in``.
     """
-    K = obs.K.to(samples.contour_points.dtype)
-    u, v = project(samples.contour_points, K)
-    z = samples.contour_points[..., 2]
-    du, dv = samples.contour_dirs[..., 0], samples.contour_dirs[..., 1]
-    o_in, in_ok = sample_depth(obs.depth, u - s.contour_inside_px * du, v - s.contour_inside_px * dv)
-    o_in = o_in.to(z.dtype)
-    measured = samples.contour_valid & in_ok & (o_in > 0)
+    u, v = _project(points, K)
+    z = points[..., 2]
+    du, dv = dirs[..., 0], dirs[..., 1]
+    o_in, in_ok = _sample_depth(depth, u - s.contour_inside_px * du, v - s.contour_inside_px * dv)
+    measured = valid & in_ok & (o_in > 0)
     occluded = measured & (o_in < z - s.contour_tau)
-    confirmed = measured & ((o_in - z).abs() < s.contour_tau)
-    jumps = torch.zeros_like(confirmed)
-    out_of_view = torch.zeros_like(confirmed)
+    confirmed = measured & (np.abs(o_in - z) < s.contour_tau)
+    jumps = np.zeros_like(confirmed)
+    out_of_view = np.zeros_like(confirmed)
     for px in s.contour_outside_px:
-        o_out, out_ok = sample_depth(obs.depth, u + px * du, v + px * dv)
-        o_out = o_out.to(z.dtype)
+        o_out, out_ok = _sample_depth(depth, u + px * du, v + px * dv)
         out_of_view |= ~out_ok
-        jumps |= out_ok & ((o_out <= 0) | ((o_out - o_in).abs() > s.jump))
+        jumps |= out_ok & ((o_out <= 0) | (np.abs(o_out - o_in) > s.jump))
     counted = measured & ~occluded & ~(out_of_view & ~jumps)
     n = counted.sum(1)
-    support = (confirmed & jumps & counted).sum(1).to(z.dtype)
-    fraction = torch.where(n >= s.min_contour, support / n.clamp_min(1).to(z.dtype),
-                           torch.full_like(support, s.outline_prior))
+    support = (confirmed & jumps & counted).sum(1).astype(np.float64)
+    fraction = np.where(n >= s.min_contour, support / np.maximum(n, 1), s.outline_prior)
     return fraction, n
 
 
-def chromaticity(rgb: torch.Tensor) -> torch.Tensor:
+def _chromaticity(rgb: np.ndarray) -> np.ndarray:
     """[..., 2] (r, g) / (r + g + b) of colours [..., 3] in [0, 1] (brightness-free colour)."""
-    total = rgb.sum(-1, keepdim=True).clamp_min(1e-6)
-    return (rgb / total)[..., :2]
+    return rgb[..., :2] / np.maximum(rgb.sum(-1, keepdims=True), 1e-6)
 
 
-def color_similarity(samples: PoseSamples, obs: Observation, agree: torch.Tensor, s: VerificationSettings
-                     ) -> tuple[torch.Tensor, torch.Tensor]:
+def _color_similarity(points: np.ndarray, colors: np.ndarray | None, has_color: np.ndarray, rgb: np.ndarray,
+                      K: np.ndarray, agree: np.ndarray, s: VerificationSettings) -> tuple[np.ndarray, np.ndarray]:
     """(similarity [B] in [0, 1] of image and mesh colours over the depth-confirmed samples ``agree``
     [B, N], NaN without colours or with fewer than ``min_color`` usable samples; their number [B]).
 
     Per sample: max(0, 1 − (|Δ chromaticity| / ``chroma_mismatch``)²) (the weight of the depth agreement);
     samples where either colour is dark carry no chromaticity and are left out. The mean over the samples
     is the similarity."""
-    B = samples.points.shape[0]
-    dtype = samples.points.dtype
-    if samples.colors is None:
-        return torch.full((B,), float("nan"), dtype=dtype), torch.zeros(B, dtype=torch.long)
-    u, v = project(samples.points, obs.K.to(dtype))
-    image_rgb, inside = sample_image(obs.rgb, u, v)
-    image_rgb = image_rgb.to(dtype) / (255.0 if obs.rgb.dtype == torch.uint8 else 1.0)
-    mesh_rgb = samples.colors.to(dtype)
-    usable = (agree & inside & samples.has_color[:, None] & torch.isfinite(mesh_rgb).all(-1)
-              & (image_rgb.mean(-1) > s.dark) & (mesh_rgb.mean(-1) > s.dark))
-    diff2 = ((chromaticity(image_rgb) - chromaticity(mesh_rgb)) ** 2).sum(-1)
-    per_sample = (1 - diff2 * (1 / s.chroma_mismatch ** 2)).clamp_min(0)
+    B = points.shape[0]
+    if colors is None:
+        return np.full(B, np.nan), np.zeros(B, np.int64)
+    u, v = _project(points, K)
+    image_rgb, inside = _sample(rgb, u, v)
+    image_rgb = image_rgb.astype(np.float64) / (255.0 if rgb.dtype == np.uint8 else 1.0)
+    usable = (agree & inside & has_color[:, None] & np.isfinite(colors).all(-1)
+              & (image_rgb.mean(-1) > s.dark) & (colors.mean(-1) > s.dark))
+    diff2 = ((_chromaticity(image_rgb) - _chromaticity(colors)) ** 2).sum(-1)
+    per_sample = np.maximum(1 - diff2 * (1 / s.chroma_mismatch ** 2), 0)
     n = usable.sum(1)
-    mean = torch.where(usable, per_sample, torch.zeros_like(per_sample)).sum(1) / n.clamp_min(1).to(dtype)
-    return torch.where(n >= s.min_color, mean, torch.full_like(mean, float("nan"))), n
+    mean = np.where(usable, per_sample, 0).sum(1) / np.maximum(n, 1)
+    return np.where(n >= s.min_color, mean, np.nan), n
 
 
-def _ramp(x: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
-    return ((x - lo) / (hi - lo)).clamp(0, 1)
+def _ramp(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    return np.clip((x - lo) / (hi - lo), 0, 1)
 
 
 def verify(samples: PoseSamples, obs: Observation, boxes: torch.Tensor | None = None,
@@ -267,27 +271,32 @@ def verify(samples: PoseSamples, obs: Observation, boxes: torch.Tensor | None = 
     """
     s = settings or VerificationSettings()
     dtype = samples.points.dtype
-    K = obs.K.to(dtype)
-    u, v = project(samples.points, K)
-    observed, inside = sample_depth(obs.depth, u, v)
-    observed = observed.to(dtype)
-    z = torch.where(samples.valid, samples.points[..., 2], torch.zeros_like(samples.points[..., 2]))
-    agreement = depth_agreement(z, observed, s.depth_tau)
-    agree = samples.valid & (observed > 0) & ((observed - z).abs() < s.depth_tau)
-    n_valid = samples.valid.sum(1).clamp_min(1).to(dtype)
-    measured = (samples.valid & (observed > 0)).sum(1).to(dtype) / n_valid
+    # numpy inside: for a few thousand samples the per-operation cost of torch would dominate.
+    as64 = lambda x: x.numpy().astype(np.float64, copy=False)  # noqa: E731
+    points, valid, K = as64(samples.points), samples.valid.numpy(), obs.K.double().numpy()
+    u, v = _project(points, K)
+    observed, _ = _sample_depth(obs.depth.numpy(), u, v)
+    z = np.where(valid, points[..., 2], 0.0)
+    agreement = depth_agreement(torch.from_numpy(z), torch.from_numpy(observed), s.depth_tau)
+    agree = valid & (observed > 0) & (np.abs(observed - z) < s.depth_tau)
+    measured = (valid & (observed > 0)).sum(1) / np.maximum(valid.sum(1), 1)
     if boxes is not None:
         # Samples beyond the image border count at the border: an object cut by the border fills the
         # (clipped) box of its whole silhouette, as a detector's amodal box clipped to the image.
         H, W = obs.depth.shape
-        vis_box = masked_boxes(agreement.visible, u.clamp(0, W - 1), v.clamp(0, H - 1))
-        coverage = box_iou(vis_box, boxes.to(torch.float32)).to(dtype)
+        vis_box = masked_boxes(agreement.visible, torch.from_numpy(np.clip(u, 0, W - 1)),
+                               torch.from_numpy(np.clip(v, 0, H - 1)))
+        coverage = box_iou(vis_box, boxes.to(torch.float32)).double().numpy()
     else:
-        coverage = torch.ones_like(agreement.score)
-    outline, n_contour = outline_support(samples, obs, s)
-    color, n_color = color_similarity(samples, obs, agree, s)
-    color_factor = torch.where(torch.isnan(color), torch.ones_like(color), _ramp(color, s.color_lo, s.color_hi))
-    score = agreement.score * coverage * _ramp(outline, s.outline_lo, s.outline_hi) * color_factor
-    return Verification(depth=agreement.score, outline=outline, n_contour=n_contour, color=color,
-                        n_color=n_color, coverage=coverage, measured=measured, score=score.clamp(0, 1),
-                        visible=agreement.visible)
+        coverage = np.ones(len(points))
+    outline, n_contour = _outline_support(as64(samples.contour_points), as64(samples.contour_dirs),
+                                          samples.contour_valid.numpy(), obs.depth.numpy(), K, s)
+    colors = None if samples.colors is None else as64(samples.colors)
+    color, n_color = _color_similarity(points, colors, samples.has_color.numpy(), obs.rgb.numpy(), K, agree, s)
+    color_factor = np.where(np.isnan(color), 1.0, _ramp(color, s.color_lo, s.color_hi))
+    depth_score = agreement.score.numpy()
+    score = np.clip(depth_score * coverage * _ramp(outline, s.outline_lo, s.outline_hi) * color_factor, 0, 1)
+    out = lambda x: torch.from_numpy(np.asarray(x, dtype=np.float64)).to(dtype)  # noqa: E731
+    return Verification(depth=out(depth_score), outline=out(outline), n_contour=torch.from_numpy(n_contour),
+                        color=out(color), n_color=torch.from_numpy(n_color), coverage=out(coverage),
+                        measured=out(measured), score=out(score), visible=agreement.visible)
