@@ -33,6 +33,14 @@ def header(sec: int = 0, nanosec: int = 0, frame_id: str = "camera"):
     return h
 
 
+def wait_for_publishers(node, executor, topic: str, count: int = 1, timeout_s: float = 30.0) -> None:
+    """Spin ``executor`` until ``node`` has discovered ``count`` publishers of ``topic``: a volatile topic
+    (/tf) loses to a subscriber what is published before discovery, which a busy machine makes slow."""
+    deadline = time.monotonic() + timeout_s
+    while node.count_publishers(topic) < count and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.1)
+
+
 def ros_env(domain_id: int | None = None) -> dict[str, str]:
     """Environment for a ROS child process: loopback discovery only, a per-run domain (ROS_DOMAIN_ID from
     the environment, else random in 100-199)."""

@@ -13,7 +13,7 @@ import pytest
 from megapose_core.examples import bundled_example
 from megapose_ros.client import PoseNodeClient, PoseNodeProcess, frame_messages, ros_process_env
 from msg_adapters.image import numpy_to_image
-from ros_helpers import REPO
+from ros_helpers import REPO, wait_for_publishers
 
 HELPERS = str(REPO / "test" / "ros_helpers.py")
 NODE_EXE = REPO / "install" / "megapose_ros" / "lib" / "megapose_ros" / "pose_node"
@@ -73,10 +73,7 @@ def test_two_namespaced_nodes_on_one_domain_answer_their_own_camera(tmp_path):
             assert client.wait_ready(60) == "ready", nodes[ns].log_text()[-2000:]
         for ns in nodes:
             assert _get_parameter(context, f"/{ns}/megapose", "tf_prefix") == f"{ns}/megapose/"
-        # /tf is volatile: the listener must know both nodes' publishers before the frames go out.
-        deadline = time.monotonic() + 30
-        while listener.count_publishers("/tf") < 2 and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.1)
+        wait_for_publishers(listener, executor, "/tf", count=2)
         stamps = {"cam1": 1_700_000_000_100_000_000, "cam2": 1_700_000_000_200_000_000}
         for ns, client in clients.items():
             client.publish(frame_messages(stamps[ns], RGB, K, [("mug", boxes[ns], 0.9)], frame_id=f"{ns}_optical"))
@@ -128,10 +125,7 @@ def test_rectified_intrinsics_depth_problems_and_tf_without_frame(tmp_path):
         executor.add_node(listener)
         with PoseNodeClient(domain, reliable=True, use_depth=True) as client:
             assert client.wait_ready(60) == "ready", node.log_text()[-2000:]
-            # /tf is volatile: what the node publishes before the listener has discovered it is lost to it.
-            deadline = time.monotonic() + 30
-            while listener.count_publishers("/tf") < 1 and time.monotonic() < deadline:
-                executor.spin_once(timeout_sec=0.1)
+            wait_for_publishers(listener, executor, "/tf")
 
             def send(mutate=None, frame_id="cam", expect_output=True):
                 nonlocal stamp

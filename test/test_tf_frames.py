@@ -10,7 +10,7 @@ import pytest
 from megapose_core.examples import bundled_example
 from megapose_ros.client import PoseNodeClient, PoseNodeProcess, frame_messages, ros_process_env
 from megapose_ros.frame_names import InstanceFrameNames
-from ros_helpers import REPO, header
+from ros_helpers import REPO, header, wait_for_publishers
 
 NODE_EXE = REPO / "install" / "megapose_ros" / "lib" / "megapose_ros" / "pose_node"
 
@@ -74,11 +74,7 @@ def test_node_publishes_object_frames_on_tf(tmp_path):
         executor.add_node(listener)
         with PoseNodeClient(domain, reliable=True, use_depth=True) as client:
             assert client.wait_ready(90) == "ready", node.log_text()[-2000:]
-            # /tf is volatile: frames sent before the listener has discovered the node's publisher are lost
-            # to it (a busy machine discovers slowly).
-            deadline = time.monotonic() + 30
-            while listener.count_publishers("/tf") < 1 and time.monotonic() < deadline:
-                executor.spin_once(timeout_sec=0.1)
+            wait_for_publishers(listener, executor, "/tf")
             stamps = []
             for i in range(2):
                 stamp = (1_700_000_000 + i) * 1_000_000_000

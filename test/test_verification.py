@@ -15,8 +15,9 @@ from scipy.spatial import cKDTree
 
 from megapose_core.evaluation.bop_io import read_ply_vertices
 from megapose_core.inference.estimator import Detection, PoseEstimator
-from megapose_core.inference.pose_samples import outline_of_render, samples_from_renders, samples_from_view_points
+from megapose_core.inference.pose_samples import samples_from_view_points
 from megapose_core.inference.verification import Observation, PoseSamples, observation, verify
+from render_samples import outline_of_render, samples_from_renders
 
 SCORE_THRESHOLD = 0.3       # the node's default score_threshold
 WRONG_DETECTIONS = Path(__file__).parent / "data" / "lmo_image3_wrong_detections.json"

@@ -113,6 +113,20 @@ def shared_dir_candidates(data: str | None) -> list:
             Path.cwd().parent / "shared"]
 
 
+def lmo_image3_poses(meshes_dir: Path, labels) -> dict:
+    """label -> GT pose TCO [4, 4] (metres) in LM-O image 3 of scene 2 of the objects ``labels``, read from
+    the scene_gt.json beside ``meshes_dir`` (the folder :func:`_lmo_frame` returns)."""
+    poses = {}
+    for g in json.loads((Path(meshes_dir).parent / "test/000002/scene_gt.json").read_text())["3"]:
+        label = f"obj_{g['obj_id']:06d}"
+        if label in labels:
+            T = np.eye(4)
+            T[:3, :3] = np.asarray(g["cam_R_m2c"]).reshape(3, 3)
+            T[:3, 3] = np.asarray(g["cam_t_m2c"]) / 1000
+            poses[label] = T
+    return poses
+
+
 def _lmo_frame(data: str | None):
     """(meshes_dir, rgb, depth metres, K, [(label, box)] of the objects at least 30 % visible) of LM-O image 3
     of scene 2, or None without the data."""

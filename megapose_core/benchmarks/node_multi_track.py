@@ -52,7 +52,7 @@ def multi_track_phase(args, model: str, use_depth: bool, local: bool) -> dict:
 
     from ..evaluation.symmetries import symmetry_transformations
     from .moving_camera import moving_camera_sequence
-    from .node import _lmo_frame, _restamp
+    from .node import _lmo_frame, _restamp, lmo_image3_poses
     scene = _lmo_frame(args.data)
     if scene is None:
         return {"multi_track_skipped": "no LM-O data (--data, $MEGAPOSE_SHARED_DIR or ../shared)"}
@@ -60,15 +60,7 @@ def multi_track_phase(args, model: str, use_depth: bool, local: bool) -> dict:
     labels = [label for label, _ in boxes]
     if len(set(labels)) != len(labels):
         return {"multi_track_skipped": "a label appears twice in the frame"}
-    gt_path = meshes_dir.parent / "test/000002/scene_gt.json"
-    poses = {}
-    for g in json.loads(gt_path.read_text())["3"]:
-        label = f"obj_{g['obj_id']:06d}"
-        if label in labels:
-            T = np.eye(4)
-            T[:3, :3] = np.asarray(g["cam_R_m2c"]).reshape(3, 3)
-            T[:3, 3] = np.asarray(g["cam_t_m2c"]) / 1000
-            poses[label] = T
+    poses = lmo_image3_poses(meshes_dir, labels)
     infos = json.loads((meshes_dir / "models_info.json").read_text())
     symmetries = {}
     for label in labels:

@@ -67,18 +67,13 @@ def _track_all_objects(meshes_dir: Path, args, threads: int) -> dict:
     all in one call, from their GT poses moved by a few millimetres: ``track_objects_ms`` (median) and
     ``track_ms_per_object``."""
     from ..inference.estimator import PoseEstimator
-    from .node import _lmo_frame
+    from .node import _lmo_frame, lmo_image3_poses
     _, rgb, depth, K, boxes = _lmo_frame(args.data)
     labels = [label for label, _ in boxes]
-    gts = json.loads((Path(meshes_dir).parent / "test/000002/scene_gt.json").read_text())["3"]
     previous = []
-    for g in gts:
-        label = f"obj_{g['obj_id']:06d}"
-        if label in labels:
-            T = np.eye(4)
-            T[:3, :3] = np.array(g["cam_R_m2c"]).reshape(3, 3)
-            T[:3, 3] = np.array(g["cam_t_m2c"]) / 1000 + [0.003, -0.002, 0.004]
-            previous.append((label, T))
+    for label, T in lmo_image3_poses(meshes_dir, labels).items():
+        T[:3, 3] += [0.003, -0.002, 0.004]
+        previous.append((label, T))
     est = PoseEstimator.create(meshes_dir, model="geometric", use_depth=True, labels=labels, num_threads=threads)
     times = []
     for i in range(args.track_steps + 3):

@@ -54,7 +54,7 @@ from .results import Detection, PoseEstimate, check_detection, check_previous_po
 from .sparse_icp import align_points_to_depth
 from .pose_samples import samples_from_view_points
 from .sparse_scores import coarse_scores, observe_view_points
-from .sparse_viewpoints import SparseViewpointSet, ViewpointSettings
+from .sparse_viewpoints import SparseViewpointSet, ViewPoints, ViewpointSettings
 from .verification import Observation, Verification, VerificationSettings, observation, verify
 
 MODEL_NAME = "geometric"
@@ -348,12 +348,13 @@ class GeometricPoseEstimator:
         return TCO, moved
 
     def _verify(self, label_idx: torch.Tensor, TCO: torch.Tensor, obs: Observation,
-                boxes: torch.Tensor | None) -> Verification:
+                boxes: torch.Tensor | None) -> tuple[ViewPoints, Verification]:
         """:func:`~.verification.verify` of poses TCO [B, 4, 4] of objects ``label_idx`` [B] from the points of
-        their nearest viewpoints (no render); ``boxes`` [B, 4] detection boxes, or None (tracking)."""
+        their nearest viewpoints (no render); ``boxes`` [B, 4] detection boxes, or None (tracking). Returns
+        those view points and the verification."""
         vp = self.viewpoints.view_points(label_idx, TCO.float())
         samples = samples_from_view_points(vp, obs.K, self.viewpoints.label_has_colors(label_idx))
-        return verify(samples, obs, boxes, self.verification_settings)
+        return vp, verify(samples, obs, boxes, self.verification_settings)
 
     def _grid(self, n: int) -> torch.Tensor:
         if n not in self._grids:
@@ -446,8 +447,8 @@ class GeometricPoseEstimator:
         t = time.perf_counter()
         obs = observation(depth, rgb, K)
         n = TCO_k.shape[1]
-        checked = self._verify(label_idx.repeat_interleave(n), TCO_k.reshape(-1, 4, 4), obs,
-                               boxes.repeat_interleave(n, 0))
+        _, checked = self._verify(label_idx.repeat_interleave(n), TCO_k.reshape(-1, 4, 4), obs,
+                                  boxes.repeat_interleave(n, 0))
         ranked = checked.score.reshape(D, n).double() + 1e-6 * final.double()
         best = torch.sort(ranked, dim=1, descending=True, stable=True).indices[:, 0]                    # [D]
         rows = torch.arange(D)
@@ -455,7 +456,7 @@ class GeometricPoseEstimator:
         if s.final_render_check and n_rounds > 0:
             crops = [self._crop(dets[i].box, K) for i in keep]
             TCO_best, _ = self._refine(labels, TCO_best, crops, depth, K, 1, max(2 * s.score_tau, 0.02))
-            checked, pick = self._verify(label_idx, TCO_best, obs, boxes), rows
+            (_, checked), pick = self._verify(label_idx, TCO_best, obs, boxes), rows
         t_scoring = time.perf_counter() - t
         TCO_out = normalize_T(TCO_best.double()).numpy()                                               # [D, 4, 4]
         terms = checked.all_terms()
@@ -503,9 +504,7 @@ class GeometricPoseEstimator:
                                       s.track_icp_iterations)
         t_refine = time.perf_counter() - t0
         t = time.perf_counter()
-        vp = self.viewpoints.view_points(label_idx, refined.float())
-        checked = verify(samples_from_view_points(vp, K_t, self.viewpoints.label_has_colors(label_idx)),
-                         observation(depth, rgb, K), None, self.verification_settings)
+        vp, checked = self._verify(label_idx, refined, observation(depth, rgb, K), None)
         new_boxes = _outline_boxes(vp, K_t)
         total = time.perf_counter() - t0
         TCO_out = normalize_T(refined.double()).numpy()                                                # [B, 4, 4]

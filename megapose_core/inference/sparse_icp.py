@@ -170,8 +170,7 @@ def align_points_to_depth(points: torch.Tensor, normals: torch.Tensor, valid: to
         n = n0 @ R.transpose(0, 2, 1)
         o, u, v, _ = _observe(p, depth_np, K_np)
         match = use & (o > 0) & (np.abs(o - p[..., 2]) < gate[:, None])
-        if NORMAL_MIN_COS > -1:
-            match &= _observed_normal_agrees(u, v, o, n, depth_np, K_np)
+        match &= _observed_normal_agrees(u, v, o, n, depth_np, K_np)
         counts = match.sum(1)
         n_matches = np.where(running, counts, n_matches)
         running &= counts >= MIN_MATCHES

@@ -17,8 +17,8 @@ that such a surface lacks:
 Input contract (all torch tensors, one pose per batch entry ``b``; float32 or float64; camera frame =
 OpenCV axes, metres):
 
-* :class:`PoseSamples` — what the model predicts at the pose, as point samples (from a render here; from a
-  precomputed viewpoint model equally well):
+* :class:`PoseSamples` — what the model predicts at the pose, as point samples (the model takes them from
+  its sparse viewpoint model, :mod:`.pose_samples`; renders give them equally well):
 
   - ``points`` [B, N, 3]: visible surface points in the camera frame (hidden-surface removed: the front
     surface only); ``valid`` [B, N] bool (padding = False).
