@@ -1,9 +1,9 @@
 # Parameters of the megapose pose node (pose_node), every one with its default.
 # Use: pose_node --ros-args --params-file <this file>   (or the launch file's params_file argument).
 # Installed to share/megapose_ros/config/. '/**' applies to the node whatever its name or namespace.
-# Live (ros2 param set while running): score_threshold, n_refiner_iterations, track_refiner_iterations,
-# mode, publish_overlay, publish_tf, lost_after_frames, max_new_objects_per_frame. The others are read
-# at start.
+# Live (ros2 param set while running): score_threshold, n_refiner_iterations,
+# track_refiner_iterations, mode, publish_overlay, publish_tf, lost_after_frames, low_score_frames,
+# max_new_objects_per_frame. The others are read at start.
 /**:
   ros__parameters:
     # Folder of object meshes: <label>.ply|obj|... or <label>/<one mesh file> (required).
@@ -41,12 +41,17 @@
     n_refiner_iterations: 5
     # Refiner iterations per frame for a tracked object (mode track).
     track_refiner_iterations: 1
-    # Mode track: an object whose pose score falls below this is re-initialised from its detection (or
-    # dropped when it has none).
+    # Mode track: an object whose pose score falls below this is re-initialised from its detection
+    # (without one: held, then dropped, see low_score_frames).
     score_threshold: 0.3
     # Mode track: a tracked object is dropped after this many frames in a row whose detections have none
     # of its label (frames without any detections message do not count).
     lost_after_frames: 10
+    # Mode track: a tracked object without a detection whose score falls below score_threshold is held
+    # (kept at its last pose that passed, not published) for up to this many frames in a row before it is
+    # dropped: a blurred or briefly occluded frame does not lose it. 0: dropped at the first such frame.
+    # Live.
+    low_score_frames: 2
     # Mode track: at most this many new objects get their (slow) full estimate per frame, the others on
     # the next frames while the ones found are tracked: the first pose comes after one estimate. 0: all at
     # once. Live.

@@ -77,6 +77,7 @@ from msg_adapters.tf import poses_to_tf_message
 NODE_NAME = "megapose"
 SO3_GRID_SIZES = (72, 512, 576, 4608)  # megapose_core.hypotheses.SO3_GRID_SIZES (+ 512, an alias of 576)
 SYNC_POLL_PERIOD_S = 0.003  # how often the wall-clock detections timeout is checked (when on)
+IMAGE_QUEUE_DEPTH = 2   # DDS history depth of the image and depth subscriptions (see __init__)
 HEAP_TRIM_PERIOD_S = 5.0  # free C-heap pages go back to the system this often (flow.HeapTrimmer)
 COLLISION_MESH_MAX_FACES = 1000  # triangles of a planning-scene mesh (collision checks scale with it)
 SHUTDOWN_JOIN_S = 1.0  # the worker gets this long to finish its frame; SIGINT/SIGTERM exit within 2 s
@@ -108,10 +109,14 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "n_refiner_iterations": (5, "Refiner iterations of a full estimate."),
     "track_refiner_iterations": (1, "Refiner iterations per frame for a tracked object (mode track)."),
     "score_threshold": (0.3, "Mode track: an object whose pose score falls below this is re-initialised from "
-                        "its detection (or dropped when it has none)."),
+                        "its detection (without one: held, then dropped, see low_score_frames)."),
     "lost_after_frames": (10, "Mode track: a tracked object is dropped after this many frames in a row "
                           "whose detections have none of its label (frames without any detections message do "
                           "not count)."),
+    "low_score_frames": (2, "Mode track: a tracked object without a detection whose score falls below "
+                         "score_threshold is held (kept at its last pose that passed, not published) for up to "
+                         "this many frames in a row before it is dropped: a blurred or briefly occluded frame "
+                         "does not lose it. 0: dropped at the first such frame. Live."),
     "max_new_objects_per_frame": (1, "Mode track: at most this many new objects get their (slow) full estimate "
                                   "per frame, the others on the next frames while the ones found are tracked: "
                                   "the first pose comes after one estimate. 0: all at once. Live."),
@@ -172,7 +177,7 @@ NAMESPACED_DEFAULTS = ("tf_prefix",)
 # Parameters that `ros2 param set` may change while the node runs (validated by _on_set_parameters); the
 # others are read once at start and refused at run time.
 LIVE_PARAMETERS = ("score_threshold", "n_refiner_iterations", "track_refiner_iterations", "mode", "publish_overlay",
-                   "publish_tf", "lost_after_frames", "max_new_objects_per_frame")
+                   "publish_tf", "lost_after_frames", "low_score_frames", "max_new_objects_per_frame")
 
 
 class ConfigError(ValueError):
@@ -231,9 +236,16 @@ class PoseNode(ManagedPoseNode):
             qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         else:
             qos = qos_profile_sensor_data
+        # The image streams keep only the newest IMAGE_QUEUE_DEPTH samples in DDS: Fast DDS keeps a buffer of
+        # the largest sample's size for each sample it ever held at once (its payload pool only grows), so a
+        # deeper queue is megabytes that stay after the first time the node falls behind; the sync's own
+        # queues (sync_queue_size) still hold the frames that wait for slower streams.
+        image_qos = QoSProfile(depth=IMAGE_QUEUE_DEPTH, reliability=qos.reliability, history=qos.history,
+                               durability=qos.durability)
         types = {"image": Image, "camera_info": CameraInfo, "detections": Detection2DArray, "depth": Image}
         # Created on activate, destroyed on deactivate (megapose_ros.lifecycle).
-        self._subscription_specs = [(types[s], s, partial(self._on_message, s), qos) for s in streams]
+        self._subscription_specs = [(types[s], s, partial(self._on_message, s),
+                                     image_qos if s in ("image", "depth") else qos) for s in streams]
         self._subs: list = []
 
         # Outputs.
@@ -310,6 +322,7 @@ class PoseNode(ManagedPoseNode):
             (cfg["n_refiner_iterations"] >= 0, "n_refiner_iterations must be >= 0"),
             (cfg["track_refiner_iterations"] >= 0, "track_refiner_iterations must be >= 0"),
             (cfg["lost_after_frames"] >= 1, "lost_after_frames must be >= 1"),
+            (cfg["low_score_frames"] >= 0, "low_score_frames must be >= 0"),
             (cfg["max_new_objects_per_frame"] >= 0, "max_new_objects_per_frame must be >= 0"),
             (0.0 <= cfg["reinit_iou_threshold"] <= 1.0, "reinit_iou_threshold must be in [0, 1]"),
             (cfg["sync_tolerance_s"] >= 0, "sync_tolerance_s must be >= 0"),
@@ -346,6 +359,7 @@ class PoseNode(ManagedPoseNode):
             "track_refiner_iterations": (lambda v: v >= 0, "must be >= 0"),
             "mode": (lambda v: v in ("estimate", "track"), "must be estimate or track"),
             "lost_after_frames": (lambda v: v >= 1, "must be >= 1"),
+            "low_score_frames": (lambda v: v >= 0, "must be >= 0"),
             "max_new_objects_per_frame": (lambda v: v >= 0, "must be >= 0"),
         }
         for p in params:
@@ -444,7 +458,8 @@ class PoseNode(ManagedPoseNode):
             est, mode=cfg["mode"], score_threshold=cfg["score_threshold"], lost_after_frames=cfg["lost_after_frames"],
             reinit_iou_threshold=cfg["reinit_iou_threshold"], n_refiner_iterations=cfg["n_refiner_iterations"],
             track_refiner_iterations=cfg["track_refiner_iterations"],
-            max_new_objects_per_frame=cfg["max_new_objects_per_frame"], make_detection=Detection)
+            max_new_objects_per_frame=cfg["max_new_objects_per_frame"], low_score_frames=cfg["low_score_frames"],
+            make_detection=Detection)
         self._mesh_resources = self._find_mesh_resources()
         self._symmetric_poses = SymmetricPoseFilter(self._load_symmetries(list(est.labels)))
         if self._pub_collision is not None:
@@ -635,7 +650,8 @@ class PoseNode(ManagedPoseNode):
             return self._problem("estimator", f"{type(e).__name__}: {e}")
         for p in out.problems:
             self._problem("label" if p.startswith("unknown label") else "estimate", p)
-        self._publish(frame["image"].header, out.objects, rgb, K)
+        self._publish(frame["image"].header, out.objects, rgb, K,
+                      held=[t for t in self._tracker.tracks if t.low_score_frames])
         now = self.get_clock().now().nanoseconds
         stamp = frame["image"].header.stamp
         tracked, estimated = "track_s" in out.timings, "estimate_s" in out.timings
@@ -653,13 +669,18 @@ class PoseNode(ManagedPoseNode):
             self._latency_s = (now - (stamp.sec * 1_000_000_000 + stamp.nanosec)) / 1e9
         self._output_rate.tick()
 
-    def _publish(self, header, tracks, rgb, K) -> None:
+    def _publish(self, header, tracks, rgb, K, held=()) -> None:
+        """Publish this frame's `tracks`. `held`: tracks held for a low score (PoseTracker's
+        low_score_frames): no pose, TF or marker, but they keep their instance names and their planning-scene
+        objects (at their last confirmed pose), so that one doubtful frame does not take an obstacle away."""
         # Of a symmetric object's equivalent poses, the one nearest the pose published last for its track.
         poses = self._symmetric_poses.publishable([(t.track_id, t.label, t.TCO) for t in tracks])
         objects = [ObjectPose(t.label, TCO, t.score, self._tracker.extents(t.label), t.track_id,
                               self._tracker.box_center(t.label)) for t, TCO in zip(tracks, poses)]
+        named = objects + [ObjectPose(t.label, t.TCO, t.score, self._tracker.extents(t.label), t.track_id,
+                                      self._tracker.box_center(t.label)) for t in held]
         try:
-            instances = self._instance_names.names([(o.object_id, o.label) for o in objects])
+            instances = self._instance_names.names([(o.object_id, o.label) for o in named])
             for obj, instance in zip(objects, instances):
                 pose = pose_to_msg(obj.TCO, header)
                 self._pub_pose.publish(pose)
@@ -668,12 +689,12 @@ class PoseNode(ManagedPoseNode):
             if self._pub_collision is not None:
                 prefix = self.cfg["tf_prefix"]
                 self._publish_collision_ops(self._collision_scene.update(
-                    [(prefix + instance, o.label, o.TCO) for o, instance in zip(objects, instances)]), header)
+                    [(prefix + instance, o.label, o.TCO) for o, instance in zip(named, instances)]), header)
             self._pub_det.publish(poses_to_detection3d_array(objects, header))
             markers, self._marker_ids = poses_to_marker_array(objects, header, self._marker_ids, self._mesh_resources)
             self._pub_markers.publish(markers)
             if self.cfg["publish_tf"]:
-                names = self._frame_names.names([(o.object_id, o.label) for o in objects])
+                names = self._frame_names.names([(o.object_id, o.label) for o in named])[:len(objects)]
                 if objects and not header.frame_id:   # tf2 rejects a transform without a parent frame
                     self._problem("tf_frame", "the image has an empty header.frame_id: no TF published (set the "
                                   "camera driver's frame id)")

@@ -7,16 +7,18 @@ Per frame, given the 2D detections (label, box, score):
   * a track with a detection of its label (associated by IoU with the box its previous pose projects to)
     is re-initialised from that detection (full estimate) when its new score < score_threshold or when the
     box of its new pose and the detection box disagree (IoU < reinit_iou_threshold);
-  * a track without a detection is kept on its tracked pose, and dropped when its score < score_threshold
-    or after lost_after_frames frames in a row without a detection;
+  * a track without a detection is kept on its tracked pose, and dropped after lost_after_frames frames in a
+    row without a detection; one whose score falls below score_threshold is held: kept at its last pose that
+    passed (so the next frame is tracked from it), but not output, for up to low_score_frames frames in a row
+    (a blurred or briefly occluded frame), then dropped; one frame that passes again ends the hold;
   * a detection that no track claims starts a new track (full estimate); with max_new_objects_per_frame > 0, at
     most that many per frame (the best-scored first), the others waiting for the next frames, so the
     first pose comes after one estimate and the objects already found are tracked meanwhile. A new
     detection whose estimate failed backs off (not retried for 1, 2, 4, ... frames, then after the
     others; see detection_backoff), so that it cannot starve the other objects.
   A frame without any detector output (`detections=None`: the detector is slower than the camera) only
-  refines the live tracks: a track is dropped when its score < score_threshold, and its count of frames
-  without a detection is left as it is (the detector said nothing about it).
+  refines the live tracks (low scores held or dropped as above), and their count of frames without a
+  detection is left as it is (the detector said nothing about it).
   `reset()` forgets every track: the next frame starts again from the detections.
 
 The estimator is any object with `labels`, `mesh_extents(label)`, `estimate(rgb, K, detections, depth,
@@ -57,14 +59,16 @@ class Track:
     pose_box: Box | None = None  # box of the pose in the last image (the estimator's, or projected extents)
     frames_without_detection: int = 0
     source: str = "estimate"  # how the current pose was obtained: "estimate" | "track"
+    low_score_frames: int = 0  # frames in a row whose tracked score fell below the threshold (held, not output)
 
 
 @dataclass
 class FrameOutput:
-    """Result of one frame: the objects to publish, the problems met (one line each), event counts
-    (new, tracked, reinit_low_score, reinit_iou, reinit_error, lost_no_detection, lost_low_score,
-    lost_error, estimate_failed) and wall times in seconds (estimate_s, track_s); ``waiting``: detections
-    of new objects left for the next frames (``max_new_objects_per_frame``)."""
+    """Result of one frame: the objects to publish (the tracks less those held for a low score), the
+    problems met (one line each), event counts (new, tracked, held_low_score, reinit_low_score, reinit_iou,
+    reinit_error, lost_no_detection, lost_low_score, lost_error, estimate_failed) and wall times in seconds
+    (estimate_s, track_s); ``waiting``: detections of new objects left for the next frames
+    (``max_new_objects_per_frame``)."""
     objects: list[Track]
     problems: list[str] = field(default_factory=list)
     events: Counter = field(default_factory=Counter)
@@ -144,11 +148,14 @@ class PoseTracker:
     def __init__(self, estimator: Any, mode: str = "track", score_threshold: float = 0.3,
                  lost_after_frames: int = 10, reinit_iou_threshold: float = 0.3, n_refiner_iterations: int = 5,
                  track_refiner_iterations: int = 1, max_new_objects_per_frame: int = 0,
+                 low_score_frames: int = 0,
                  make_detection: Callable[[str, Box, float | None], Any] = _Detection):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         if lost_after_frames < 1:
             raise ValueError(f"lost_after_frames must be >= 1, got {lost_after_frames}")
+        if low_score_frames < 0:
+            raise ValueError(f"low_score_frames must be >= 0, got {low_score_frames}")
         self.estimator = estimator
         self.mode = mode
         self.score_threshold = float(score_threshold)
@@ -157,6 +164,7 @@ class PoseTracker:
         self.n_refiner_iterations = int(n_refiner_iterations)
         self.track_refiner_iterations = int(track_refiner_iterations)
         self.max_new_objects_per_frame = int(max_new_objects_per_frame)
+        self.low_score_frames = int(low_score_frames)
         self.make_detection = make_detection
         self.tracks: list[Track] = []
         self._next_id = 1
@@ -265,13 +273,20 @@ class PoseTracker:
                     missed = track.frames_without_detection + (0 if no_detector_output else 1)
                     det_box = track.det_box
                     if score < self.score_threshold:
-                        out.events["lost_low_score"] += 1
+                        if track.low_score_frames >= self.low_score_frames or missed >= self.lost_after_frames:
+                            out.events["lost_low_score"] += 1
+                            continue
+                        # Held: its last pose that passed stays (a pose that failed is no start for the next
+                        # frame), and it is not output until a frame passes again.
+                        kept.append(replace(track, score=score, frames_without_detection=missed,
+                                            low_score_frames=track.low_score_frames + 1))
+                        out.events["held_low_score"] += 1
                         continue
                     if missed >= self.lost_after_frames:
                         out.events["lost_no_detection"] += 1
                         continue
                 kept.append(replace(track, TCO=TCO, score=score, det_box=det_box, pose_box=box,
-                                    frames_without_detection=missed, source="track"))
+                                    frames_without_detection=missed, source="track", low_score_frames=0))
                 out.events["tracked"] += 1
         new = [dets[di] for di in unpaired]
         if self.mode == "track" and not no_detector_output:
@@ -307,8 +322,8 @@ class PoseTracker:
                 TCO = np.asarray(res.TCO, dtype=np.float64)
                 kept.append(replace(track, TCO=TCO, score=float(res.score), det_box=tuple(det.box),
                                     pose_box=self._projected_box(K, det.label, TCO),
-                                    frames_without_detection=0, source="estimate"))
+                                    frames_without_detection=0, source="estimate", low_score_frames=0))
 
         self.tracks = sorted(kept, key=lambda t: t.track_id)
-        out.objects = list(self.tracks)
+        out.objects = [t for t in self.tracks if t.low_score_frames == 0]
         return out

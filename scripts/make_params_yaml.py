@@ -6,7 +6,7 @@ from pathlib import Path
 
 from rclpy.parameter import Parameter
 
-from megapose_ros.pose_node import NAMESPACED_DEFAULTS, PARAMETERS
+from megapose_ros.pose_node import LIVE_PARAMETERS, NAMESPACED_DEFAULTS, PARAMETERS
 
 OUT = Path(__file__).resolve().parents[1] / "config" / "pose_node.yaml"
 
@@ -23,9 +23,9 @@ def main() -> None:
     lines = ["# Parameters of the megapose pose node (pose_node), every one with its default.",
              "# Use: pose_node --ros-args --params-file <this file>   (or the launch file's params_file argument).",
              "# Installed to share/megapose_ros/config/. '/**' applies to the node whatever its name or namespace.",
-             "# Live (ros2 param set while running): score_threshold, n_refiner_iterations, track_refiner_iterations,",
-             "# mode, publish_overlay, publish_tf, lost_after_frames, max_new_objects_per_frame. The others are read",
-             "# at start.",
+             *("# " + line for line in textwrap.wrap(
+                 f"Live (ros2 param set while running): {', '.join(LIVE_PARAMETERS)}. The others are read at "
+                 "start.", 100)),
              "/**:", "  ros__parameters:"]
     for name, (default, description) in PARAMETERS.items():
         lines += ["    # " + line for line in textwrap.wrap(description, 100)]

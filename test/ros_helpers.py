@@ -172,7 +172,8 @@ def _fake_node(argv: list[str]) -> None:
     10 cm cube, the pose back-projected from the box centre at 1 m): exercises the node's wiring without
     networks. With the environment variable FAKE_ESTIMATE_SLEEP_S, estimate() first sleeps that long (a slow estimator); with
     FAKE_TRACK_FLIP, track() turns each pose by 180° about the object's z axis (a symmetric object's
-    estimates flipping)."""
+    estimates flipping); with FAKE_TRACK_SCORE_FILE, track() scores its poses with the number in that file,
+    read at each call (default 0.8)."""
     import dataclasses
     import types
 
@@ -210,7 +211,9 @@ def _fake_node(argv: list[str]) -> None:
             if os.environ.get("FAKE_TRACK_FLIP"):   # every result turned by 180° about the object z axis
                 flip = np.diag([-1.0, -1.0, 1.0, 1.0])
                 previous = [(l, T @ flip) for l, T in previous]
-            return [types.SimpleNamespace(label=l, TCO=T, score=0.8, coarse_score=0.8, box=None, timings={},
+            score_file = os.environ.get("FAKE_TRACK_SCORE_FILE")
+            score = float(open(score_file).read()) if score_file else 0.8
+            return [types.SimpleNamespace(label=l, TCO=T, score=score, coarse_score=score, box=None, timings={},
                                           error=None) for l, T in previous]
 
     mod = types.ModuleType("megapose_core.inference.estimator")

@@ -218,3 +218,74 @@ def test_grasp_outputs_over_dds(tmp_path):
                 node.wait()
         log.close()
     assert node.returncode == 0, node_log()
+
+
+@pytest.mark.timeout(120)
+def test_held_track_keeps_its_planning_scene_object_over_dds(tmp_path):
+    """A tracked object whose score dips below score_threshold for a frame (no detection) is held: no pose
+    for that frame, but its collision object stays (no REMOVE / ADD) and it comes back under the same
+    instance topic; after more than low_score_frames such frames in a row it is dropped (REMOVE)."""
+    from geometry_msgs.msg import PoseStamped
+    from moveit_msgs.msg import CollisionObject
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    from megapose_ros.client import PoseNodeClient, frame_messages, ros_process_env
+    meshes = tmp_path / "meshes"
+    _write_meshes(meshes)
+    score = tmp_path / "score.txt"
+    score.write_text("0.8")
+    domain = random.randint(100, 199)
+    env = {**ros_process_env(domain), "FAKE_LABELS": "plate", "FAKE_TRACK_SCORE_FILE": str(score)}
+    params = ["meshes_dir:=" + str(meshes), "mode:=track", "reliable_qos:=true", "tf_prefix:=obj/",
+              "publish_collision_objects:=true", "low_score_frames:=2", "track_without_detections:=false",
+              "diagnostics_period_s:=0.5"]
+    argv = [sys.executable, HELPERS, "fake_node", "--ros-args"] + [a for p in params for a in ("-p", p)]
+    log = open(tmp_path / "node.log", "w")
+    node = subprocess.Popen(argv, env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+
+    def node_log():
+        log.flush()
+        return (tmp_path / "node.log").read_text()[-3000:]
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    rgb = np.full((480, 640, 3), 90, np.uint8)
+    try:
+        with PoseNodeClient(domain, reliable=True) as client:
+            poses, scene = _Recorder(), _Recorder()
+            client.node.create_subscription(PoseStamped, "/megapose/objects/plate/pose", poses, 50)
+            client.node.create_subscription(CollisionObject, "/collision_object", scene,
+                                            QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+            assert client.wait_ready(60) == "ready", node_log()
+            assert _wait(lambda: client.node.count_publishers("/collision_object") == 1, 10), node_log()
+
+            def frame(i, boxes, track_score):
+                score.write_text(str(track_score))
+                stamp = (1_700_000_000 + i) * 1_000_000_000
+                client.publish(frame_messages(stamp, rgb, K, boxes, frame_id="cam_optical"))
+                result = client.wait_frame(stamp, 30)
+                assert result is not None, node_log()
+                return [o["label"] for o in result.objects]
+
+            assert frame(0, [("plate", (250, 300, 330, 360), 0.9)], 0.8) == ["plate"]   # estimated
+            assert frame(1, [], 0.8) == ["plate"]                                       # tracked
+            assert frame(2, [], 0.1) == []                                              # held: no pose
+            assert frame(3, [], 0.8) == ["plate"]                                       # back
+            assert _wait(lambda: len(poses.snapshot()) == 3 and len(scene.snapshot()) >= 4, 5), node_log()
+            ops = [m.operation for m in scene.snapshot()]
+            assert ops == [CollisionObject.ADD, CollisionObject.MOVE, CollisionObject.MOVE, CollisionObject.MOVE]
+            for i in (4, 5, 6):   # low three times in a row: held twice, then dropped
+                frame(i, [], 0.1)
+            assert _wait(lambda: scene.snapshot()[-1].operation == CollisionObject.REMOVE, 5), node_log()
+            assert [m.operation for m in scene.snapshot()][4:] == [CollisionObject.MOVE, CollisionObject.MOVE,
+                                                                    CollisionObject.REMOVE]
+            diag = client.wait_diagnostics(lambda v: int(v.get("events_held_low_score", 0)) >= 3, 5)
+            assert diag is not None and int(diag["events_lost_low_score"]) == 1, client.diagnostics
+    finally:
+        if node.poll() is None:
+            node.send_signal(2)
+            try:
+                node.wait(10)
+            except subprocess.TimeoutExpired:
+                node.kill()
+                node.wait()
+        log.close()
+    assert node.returncode == 0, node_log()

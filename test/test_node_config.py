@@ -96,12 +96,13 @@ def test_params_file_start_and_live_parameters(tmp_path):
         # Live: accepted and in effect; bad values refused with a reason, the old value kept.
         for name, value in (("score_threshold", 0.55), ("n_refiner_iterations", 2), ("track_refiner_iterations", 3),
                             ("mode", "track"), ("publish_overlay", True), ("publish_tf", False),
-                            ("lost_after_frames", 4)):
+                            ("lost_after_frames", 4), ("low_score_frames", 0)):
             r = set_(name, value)
             assert r.successful, (name, r.reason)
             assert get(name) == [value]
         for name, value, why in (("score_threshold", 1.5, "[0, 1]"), ("mode", "sometimes", "estimate or track"),
-                                 ("lost_after_frames", 0, ">= 1"), ("n_refiner_iterations", -1, ">= 0")):
+                                 ("lost_after_frames", 0, ">= 1"), ("n_refiner_iterations", -1, ">= 0"),
+                                 ("low_score_frames", -1, ">= 0")):
             r = set_(name, value)
             assert not r.successful and why in r.reason, (name, r.reason)
         assert get("score_threshold", "mode") == [0.55, "track"]

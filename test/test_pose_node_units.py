@@ -294,6 +294,45 @@ def test_parameters_reach_the_estimator(rclpy_context, monkeypatch, params, expe
         assert "n_pose_hypotheses" not in got  # 0 = the model's default: not passed
 
 
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("reliable", [False, True])
+def test_image_streams_keep_a_short_dds_queue(rclpy_context, monkeypatch, reliable):
+    """Fast DDS keeps one buffer of the largest sample's size per sample a reader ever held at once: the
+    image and depth subscriptions keep IMAGE_QUEUE_DEPTH samples (not the 5 / 10 of the small streams), so
+    that falling behind once does not leave megabytes held for the rest of the run."""
+    from rclpy.qos import ReliabilityPolicy
+
+    from megapose_ros.pose_node import IMAGE_QUEUE_DEPTH
+
+    class FakeEstimator:
+        labels, requires_depth, model_name = ["mug"], True, "fake-model"
+
+        @classmethod
+        def create(cls, **kwargs):
+            return cls()
+
+    fake = types.ModuleType("megapose_core.inference.estimator")
+    fake.PoseEstimator, fake.Detection = FakeEstimator, SimpleNamespace
+    monkeypatch.setitem(sys.modules, fake.__name__, fake)
+    node = make_node(rclpy_context, meshes_dir="/nonexistent", use_depth=True, reliable_qos=reliable)
+    try:
+        def input_qos():   # the subscriptions are created on activation, after the model is ready
+            return {sub.topic_name.rsplit("/", 1)[-1]: sub.qos_profile for sub in list(node.subscriptions)
+                    if sub.topic_name.rsplit("/", 1)[-1] in ("image", "depth", "camera_info", "detections")}
+        deadline = time.monotonic() + 20
+        while len(input_qos()) < 4 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        qos = input_qos()
+        assert sorted(qos) == ["camera_info", "depth", "detections", "image"]
+        assert IMAGE_QUEUE_DEPTH <= 2 and qos["image"].depth == qos["depth"].depth == IMAGE_QUEUE_DEPTH
+        assert qos["camera_info"].depth == qos["detections"].depth == (10 if reliable else 5)
+        want = ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT
+        assert {q.reliability for q in qos.values()} == {want}
+    finally:
+        node.stop()
+        node.destroy_node()
+
+
 # ---------------------------------------------------------------- message round trips of the clients
 def test_pose_msg_round_trip_and_boxes_to_detections():
     from msg_adapters.detections import boxes_to_detections, detections_to_boxes

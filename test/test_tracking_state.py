@@ -176,6 +176,49 @@ def test_low_score_without_detection_drops(est):
     assert out.objects == [] and out.events["lost_low_score"] == 1 and kinds(est) == ["estimate", "track"]
 
 
+def test_low_score_without_detection_is_held_then_dropped(est):
+    tr = make(est, low_score_frames=2)
+    tr.step(RGB, K, [det("mug", est.scene[0][1])])
+    est.scores["mug"] = 0.1
+    for n, detections in ((1, []), (2, None)):   # held: not output, still tracked (with or without a detector)
+        out = tr.step(RGB, K, detections)
+        assert out.objects == [] and out.events["held_low_score"] == 1
+        assert [(t.track_id, t.low_score_frames) for t in tr.tracks] == [(1, n)]
+    out = tr.step(RGB, K, [])
+    assert out.objects == [] and tr.tracks == [] and out.events["lost_low_score"] == 1
+    assert kinds(est) == ["estimate", "track", "track", "track"]
+
+
+def test_held_track_resumes_from_its_last_confirmed_pose(est):
+    tr = make(est, low_score_frames=2)
+    first = est.scene[0][1].copy()
+    tr.step(RGB, K, [det("mug", first)])
+    est.scene = [("mug", pose_at(0.03, 0.0, 1.0))]   # the failing frame's pose is not taken
+    est.scores["mug"] = 0.1
+    tr.step(RGB, K, None)
+    np.testing.assert_array_equal(tr.tracks[0].TCO, first)
+    est.scores["mug"] = 0.8
+    out = tr.step(RGB, K, None)
+    assert [(o.track_id, o.source, o.low_score_frames) for o in out.objects] == [(1, "track", 0)]
+    assert out.objects[0].TCO[0, 3] == pytest.approx(0.03) and out.objects[0].score == 0.8
+    est.scores["mug"] = 0.1   # a new hold counts from zero again
+    tr.step(RGB, K, None)
+    assert tr.tracks[0].low_score_frames == 1
+
+
+def test_held_track_with_a_detection_is_reinitialised(est):
+    tr = make(est, low_score_frames=2)
+    tr.step(RGB, K, [det("mug", est.scene[0][1])])
+    est.scores["mug"] = 0.1
+    tr.step(RGB, K, [])
+    est.scores["mug"] = 0.9
+    out = tr.step(RGB, K, [det("mug", est.scene[0][1])])
+    assert out.events["tracked"] == 1 and [(o.track_id, o.low_score_frames) for o in out.objects] == [(1, 0)]
+    est.scores["mug"] = 0.1
+    out = tr.step(RGB, K, [det("mug", est.scene[0][1])])   # low with a detection: re-estimated, as before
+    assert out.events["reinit_low_score"] == 1 and kinds(est)[-1] == "estimate"
+
+
 def test_reset_starts_again_from_detections(est):
     tr = make(est)
     tr.step(RGB, K, [det("mug", est.scene[0][1])])
@@ -250,6 +293,8 @@ def test_bad_arguments():
         PoseTracker(FakeEstimator(), mode="follow")
     with pytest.raises(ValueError, match="lost_after_frames"):
         PoseTracker(FakeEstimator(), lost_after_frames=0)
+    with pytest.raises(ValueError, match="low_score_frames"):
+        PoseTracker(FakeEstimator(), low_score_frames=-1)
 
 
 # ---------------------------------------------------------------- overlay
