@@ -674,11 +674,12 @@ class PoseNode(ManagedPoseNode):
         low_score_frames): no pose, TF or marker, but they keep their instance names and their planning-scene
         objects (at their last confirmed pose), so that one doubtful frame does not take an obstacle away."""
         # Of a symmetric object's equivalent poses, the one nearest the pose published last for its track.
+        def as_object(t, TCO):
+            return ObjectPose(t.label, TCO, t.score, self._tracker.extents(t.label), t.track_id,
+                              self._tracker.box_center(t.label))
         poses = self._symmetric_poses.publishable([(t.track_id, t.label, t.TCO) for t in tracks])
-        objects = [ObjectPose(t.label, TCO, t.score, self._tracker.extents(t.label), t.track_id,
-                              self._tracker.box_center(t.label)) for t, TCO in zip(tracks, poses)]
-        named = objects + [ObjectPose(t.label, t.TCO, t.score, self._tracker.extents(t.label), t.track_id,
-                                      self._tracker.box_center(t.label)) for t in held]
+        objects = [as_object(t, TCO) for t, TCO in zip(tracks, poses)]
+        named = objects + [as_object(t, t.TCO) for t in held]
         try:
             instances = self._instance_names.names([(o.object_id, o.label) for o in named])
             for obj, instance in zip(objects, instances):

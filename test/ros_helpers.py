@@ -4,6 +4,8 @@ from __future__ import annotations
 import importlib
 import os
 import random
+import signal
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -55,6 +57,17 @@ def ros_env(domain_id: int | None = None) -> dict[str, str]:
 
 # ---------------------------------------------------------------- child processes of the DDS tests
 # Run as `python test/ros_helpers.py <role> ...`; each role prints one JSON line and exits 0 on success.
+
+def stop_process(proc, timeout_s: float = 10.0) -> None:
+    """SIGINT to a child process still running, then wait up to `timeout_s`; killed if it hangs."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
 
 def fresh_shell_command(args: list[str]) -> list[str]:
     """argv that runs `python <args>` in a fresh bash (no inherited environment but HOME, a system PATH and

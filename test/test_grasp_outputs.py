@@ -97,6 +97,19 @@ def _wait(predicate, timeout_s):
     return False
 
 
+def _start_fake_node(tmp_path, env, params):
+    """The pose node with the stand-in estimator of ros_helpers (`params`: "name:=value" strings), its log
+    in tmp_path; returns (process, log file, a function giving the log's tail)."""
+    argv = [sys.executable, HELPERS, "fake_node", "--ros-args"] + [a for p in params for a in ("-p", p)]
+    log = open(tmp_path / "node.log", "w")
+    node = subprocess.Popen(argv, env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+
+    def node_log():
+        log.flush()
+        return (tmp_path / "node.log").read_text()[-3000:]
+    return node, log, node_log
+
+
 @pytest.mark.timeout(120)
 def test_grasp_outputs_over_dds(tmp_path):
     from geometry_msgs.msg import PoseStamped
@@ -114,13 +127,7 @@ def test_grasp_outputs_over_dds(tmp_path):
               "label_map:='{\"41\": mug, 61: plate}'", "publish_collision_objects:=true", "score_threshold:=0.0",
               "reinit_iou_threshold:=0.0", "max_new_objects_per_frame:=0", "lost_after_frames:=2",
               "diagnostics_period_s:=0.5", "track_without_detections:=false"]
-    argv = [sys.executable, HELPERS, "fake_node", "--ros-args"] + [a for p in params for a in ("-p", p)]
-    log = open(tmp_path / "node.log", "w")
-    node = subprocess.Popen(argv, env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
-
-    def node_log():
-        log.flush()
-        return (tmp_path / "node.log").read_text()[-3000:]
+    node, log, node_log = _start_fake_node(tmp_path, env, params)
     K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
     rgb = np.full((480, 640, 3), 90, np.uint8)
     box_a, box_b, box_c = (100, 100, 160, 160), (400, 120, 460, 180), (250, 300, 330, 360)
@@ -209,13 +216,7 @@ def test_grasp_outputs_over_dds(tmp_path):
             assert diag is not None, client.diagnostics
             assert "unknown label '99'" in node_log()   # the unmapped class id: ignored, with a warning
     finally:
-        if node.poll() is None:
-            node.send_signal(2)
-            try:
-                node.wait(10)
-            except subprocess.TimeoutExpired:
-                node.kill()
-                node.wait()
+        ros_helpers.stop_process(node)
         log.close()
     assert node.returncode == 0, node_log()
 
@@ -239,13 +240,7 @@ def test_held_track_keeps_its_planning_scene_object_over_dds(tmp_path):
     params = ["meshes_dir:=" + str(meshes), "mode:=track", "reliable_qos:=true", "tf_prefix:=obj/",
               "publish_collision_objects:=true", "low_score_frames:=2", "track_without_detections:=false",
               "diagnostics_period_s:=0.5"]
-    argv = [sys.executable, HELPERS, "fake_node", "--ros-args"] + [a for p in params for a in ("-p", p)]
-    log = open(tmp_path / "node.log", "w")
-    node = subprocess.Popen(argv, env=env, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
-
-    def node_log():
-        log.flush()
-        return (tmp_path / "node.log").read_text()[-3000:]
+    node, log, node_log = _start_fake_node(tmp_path, env, params)
     K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
     rgb = np.full((480, 640, 3), 90, np.uint8)
     try:
@@ -280,12 +275,6 @@ def test_held_track_keeps_its_planning_scene_object_over_dds(tmp_path):
             diag = client.wait_diagnostics(lambda v: int(v.get("events_held_low_score", 0)) >= 3, 5)
             assert diag is not None and int(diag["events_lost_low_score"]) == 1, client.diagnostics
     finally:
-        if node.poll() is None:
-            node.send_signal(2)
-            try:
-                node.wait(10)
-            except subprocess.TimeoutExpired:
-                node.kill()
-                node.wait()
+        ros_helpers.stop_process(node)
         log.close()
     assert node.returncode == 0, node_log()

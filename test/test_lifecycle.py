@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from ros_helpers import REPO
+from ros_helpers import REPO, stop_process
 
 HELPERS = str(REPO / "test" / "ros_helpers.py")
 
@@ -128,13 +128,7 @@ def test_lifecycle_transitions_over_dds(tmp_path):
             assert state() == "finalized"
             assert node.poll() is None   # finalized, still answering until stopped
     finally:
-        if node.poll() is None:
-            node.send_signal(2)
-            try:
-                node.wait(10)
-            except subprocess.TimeoutExpired:
-                node.kill()
-                node.wait()
+        stop_process(node)
         log.close()
     assert node.returncode == 0, node_log()
     assert "Traceback" not in log_path.read_text()
