@@ -31,11 +31,11 @@ setup(
     entry_points={
         "console_scripts": [
             "pose_node = megapose_ros.pose_node:main",
-            "megapose-bench = megapose_core.cli.bench:main",
+            "megapose-bench = megapose_ros.bench:main",
             "megapose-eval = megapose_core.cli.evaluate:main",
             "megapose-infer = megapose_core.cli.infer:main",
             "megapose-train = megapose_core.cli.train:main",
-            "megapose-demo = megapose_core.cli.demo:main",
+            "megapose-demo = megapose_ros.demo:main",
             "megapose-download = megapose_core.cli.download:main",
         ],
     },

@@ -1,9 +1,9 @@
 # Parameters of the megapose pose node (pose_node), every one with its default.
 # Use: pose_node --ros-args --params-file <this file>   (or the launch file's params_file argument).
 # Installed to share/megapose_ros/config/. '/**' applies to the node whatever its name or namespace.
-# Live (ros2 param set while running): score_threshold, n_refiner_iterations,
-# track_refiner_iterations, mode, publish_overlay, publish_tf, lost_after_frames, low_score_frames,
-# max_new_objects_per_frame. The others are read at start.
+# Live (ros2 param set while running): mode, n_refiner_iterations, track_refiner_iterations,
+# score_threshold, lost_after_frames, low_score_frames, max_new_objects_per_frame, publish_overlay,
+# publish_tf. The others are read at start.
 /**:
   ros__parameters:
     # Folder of object meshes: <label>.ply|obj|... or <label>/<one mesh file> (required).

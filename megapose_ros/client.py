@@ -479,3 +479,13 @@ class PoseNodeClient:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def restamp(msgs: dict, stamp_ns: int) -> None:
+    """Set the header stamp of every message of a frame (``frame_messages``), detections included."""
+    sec, nanosec = divmod(int(stamp_ns), NS_PER_S)
+    headers = [m.header for m in msgs.values()]
+    if "detections" in msgs:
+        headers += [d.header for d in msgs["detections"].detections]
+    for h in headers:
+        h.stamp.sec, h.stamp.nanosec = sec, nanosec

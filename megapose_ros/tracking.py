@@ -21,21 +21,22 @@ Per frame, given the 2D detections (label, box, score):
   detection is left as it is (the detector said nothing about it).
   `reset()` forgets every track: the next frame starts again from the detections.
 
-The estimator is any object with `labels`, `mesh_extents(label)`, `estimate(rgb, K, detections, depth,
-n_refiner_iterations)` and `track(rgb, K, previous, depth, n_refiner_iterations)`, each returning one result
-per input, in order, with .TCO, .score, .error and (track) .box, the image box of the refined pose (see
-megapose_core.inference.estimator). Without that box, the mesh's bounding box (`mesh_aabb(label)` [2, 3]
-when the estimator has it, else its extents centred on the object origin) is projected instead.
+The estimator is a megapose_core.estimation.interface.PoseEstimator (what the tracker uses of it: `labels`,
+`mesh_extents(label)`, `mesh_aabb(label)`, `estimate(rgb, K, detections, depth, n_refiner_iterations)` and
+`track(rgb, K, previous, depth, n_refiner_iterations)`, each returning one result per input, in order, with
+.TCO, .score, .error and (track) .box, the image box of the refined pose). Without that box, the mesh's
+bounding box is projected instead.
 """
 from __future__ import annotations
 
 import time
 from collections import Counter
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
+from megapose_core.geometry import boxes
 from megapose_ros.detection_backoff import DetectionBackoff
 
 Box = tuple[float, float, float, float]  # x1, y1, x2, y2 in pixels
@@ -43,6 +44,7 @@ MODES = ("estimate", "track")
 
 
 class _Detection(NamedTuple):
+    """What the estimator gets for a detection: a (label, box, score) tuple (the interface takes tuples)."""
     label: str
     box: Box
     score: float | None
@@ -80,11 +82,7 @@ def box_iou(a: Box | None, b: Box | None) -> float:
     """Intersection over union of two (x1, y1, x2, y2) boxes; 0.0 if either is None or empty."""
     if a is None or b is None:
         return 0.0
-    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = iw * ih
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
+    return float(boxes.box_iou(a, b))
 
 
 def projected_box(K: np.ndarray, TCO: np.ndarray, extents: np.ndarray, center: np.ndarray | None = None
@@ -95,14 +93,11 @@ def projected_box(K: np.ndarray, TCO: np.ndarray, extents: np.ndarray, center: n
     half = np.asarray(extents, dtype=np.float64).reshape(3) / 2
     signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
     corners = signs * half + (0.0 if center is None else np.asarray(center, dtype=np.float64).reshape(3))
-    pts = corners @ TCO[:3, :3].T + TCO[:3, 3]
-    if np.any(pts[:, 2] <= 1e-3):
+    TCO = np.asarray(TCO, dtype=np.float64)
+    if np.any(corners @ TCO[2, :3] + TCO[2, 3] <= 1e-3):
         return None
-    uv = pts @ np.asarray(K, dtype=np.float64).T
-    uv = uv[:, :2] / uv[:, 2:]
-    x1, y1 = uv.min(axis=0)
-    x2, y2 = uv.max(axis=0)
-    return float(x1), float(y1), float(x2), float(y2)
+    box = boxes.object_points_boxes(corners[None], TCO[None], np.asarray(K, dtype=np.float64))[0]
+    return tuple(float(v) for v in box)
 
 
 def _center_distance(a: Box, b: Box) -> float:
@@ -148,8 +143,7 @@ class PoseTracker:
     def __init__(self, estimator: Any, mode: str = "track", score_threshold: float = 0.3,
                  lost_after_frames: int = 10, reinit_iou_threshold: float = 0.3, n_refiner_iterations: int = 5,
                  track_refiner_iterations: int = 1, max_new_objects_per_frame: int = 0,
-                 low_score_frames: int = 0,
-                 make_detection: Callable[[str, Box, float | None], Any] = _Detection):
+                 low_score_frames: int = 0):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         if lost_after_frames < 1:
@@ -165,7 +159,6 @@ class PoseTracker:
         self.track_refiner_iterations = int(track_refiner_iterations)
         self.max_new_objects_per_frame = int(max_new_objects_per_frame)
         self.low_score_frames = int(low_score_frames)
-        self.make_detection = make_detection
         self.tracks: list[Track] = []
         self._next_id = 1
         self._extents: dict[str, np.ndarray] = {}
@@ -185,11 +178,10 @@ class PoseTracker:
 
     def box_center(self, label: str) -> np.ndarray:
         """Centre [3] metres of the mesh's axis-aligned bounding box in the object frame (the estimator's
-        `mesh_aabb`; the origin when it has none), cached."""
+        `mesh_aabb`), cached."""
         if label not in self._box_centers:
-            aabb = getattr(self.estimator, "mesh_aabb", None)
-            self._box_centers[label] = (np.asarray(aabb(label), dtype=np.float64).reshape(2, 3).mean(0)
-                                        if aabb is not None else np.zeros(3))
+            aabb = np.asarray(self.estimator.mesh_aabb(label), dtype=np.float64).reshape(2, 3)
+            self._box_centers[label] = aabb.mean(0)
         return self._box_centers[label]
 
     def _projected_box(self, K: np.ndarray, label: str, TCO: np.ndarray) -> Box | None:
@@ -305,7 +297,7 @@ class PoseTracker:
         if to_estimate:
             t0 = time.perf_counter()
             results = self._checked(self.estimator.estimate(
-                rgb, K, [self.make_detection(d.label, tuple(d.box), d.score) for _, d in to_estimate],
+                rgb, K, [_Detection(d.label, tuple(d.box), d.score) for _, d in to_estimate],
                 depth=depth, n_refiner_iterations=self.n_refiner_iterations), len(to_estimate), "estimate")
             out.timings["estimate_s"] = time.perf_counter() - t0
             for (track, det), res in zip(to_estimate, results):

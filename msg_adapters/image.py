@@ -10,6 +10,8 @@ import numpy as np
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
+from megapose_core.geometry.depth import valid_depth
+
 # encoding -> (numpy dtype without byte order, channels)
 _LAYOUTS: dict[str, tuple[str, int]] = {
     "rgb8": ("u1", 3),
@@ -78,9 +80,7 @@ def depth_to_numpy(msg: Image) -> np.ndarray:
     px = _pixels(msg, DEPTH_ENCODINGS)[..., 0]
     if msg.encoding == "16UC1":
         return px.astype(np.float32) * np.float32(0.001)
-    depth = px.astype(np.float32)
-    depth[~np.isfinite(depth) | (depth < 0)] = 0.0
-    return depth
+    return valid_depth(px)
 
 
 def numpy_to_image(array: np.ndarray, encoding: str, header: Header | None = None,

@@ -1,12 +1,10 @@
 """Write config/pose_node.yaml from the node's parameter table (every parameter, its default, its
-description as a comment). Run after changing PARAMETERS in megapose_ros/pose_node.py; a test checks that
+description as a comment). Run after changing PARAMETERS in megapose_ros/parameters.py; a test checks that
 the file and the table agree."""
 import textwrap
 from pathlib import Path
 
-from rclpy.parameter import Parameter
-
-from megapose_ros.pose_node import LIVE_PARAMETERS, NAMESPACED_DEFAULTS, PARAMETERS
+from megapose_ros.parameters import LIVE_PARAMETERS, NAMESPACED_DEFAULTS, PARAMETERS, STRING_ARRAY
 
 OUT = Path(__file__).resolve().parents[1] / "config" / "pose_node.yaml"
 
@@ -27,9 +25,9 @@ def main() -> None:
                  f"Live (ros2 param set while running): {', '.join(LIVE_PARAMETERS)}. The others are read at "
                  "start.", 100)),
              "/**:", "  ros__parameters:"]
-    for name, (default, description) in PARAMETERS.items():
+    for name, (default, description, *_) in PARAMETERS.items():
         lines += ["    # " + line for line in textwrap.wrap(description, 100)]
-        if default is Parameter.Type.STRING_ARRAY:
+        if default == STRING_ARRAY:
             lines.append(f'    # {name}: ["obj_000005", "obj_000008"]   (unset = every mesh of meshes_dir)')
         elif name in NAMESPACED_DEFAULTS:   # set here, it would no longer follow the namespace
             lines.append(f"    # {name}: {yaml_value(default)}   (unset = <namespace>/<node name>/)")

@@ -32,8 +32,8 @@ sys.path.insert(0, str(REPO))
 
 from megapose_core.evaluation.bop_io import read_ply_vertices  # noqa: E402
 from megapose_core.examples import bundled_example  # noqa: E402
-from megapose_core.inference.estimator import Detection  # noqa: E402
-from megapose_core.inference.geometric import GeometricPoseEstimator  # noqa: E402
+from megapose_core.estimation.results import Detection  # noqa: E402
+from megapose_core.geometric import GeometricPoseEstimator  # noqa: E402
 
 TERMS = ("score", "depth", "outline", "color", "coverage")
 YCBV_WRONG_BOXES = {"board": (450, 220, 580, 460), "mustard": (395, 105, 478, 350), "banana": (205, 298, 400, 398),
@@ -163,7 +163,7 @@ def plot(cases: list[dict], path: Path, threshold: float = 0.3) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from megapose_core.inference.verification import VerificationSettings
+    from megapose_core.geometric.verification import VerificationSettings
     settings = VerificationSettings()
     groups = list(dict.fromkeys(c["group"] for c in cases))
     fig, axes = plt.subplots(1, len(TERMS), figsize=(3.2 * len(TERMS), 0.9 + 0.55 * len(groups) * 2), sharey=True)

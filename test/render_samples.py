@@ -1,6 +1,6 @@
 """PoseSamples from depth + colour renders (test helper): the reference against which the verification's
 terms are tested on synthetic and rendered scenes; the model itself takes its samples from the sparse
-viewpoint model (megapose_core.inference.pose_samples)."""
+viewpoint model (megapose_core.geometric.pose_samples)."""
 from __future__ import annotations
 
 from typing import Sequence
@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import torch
 
-from megapose_core.inference.verification import PoseSamples
+from megapose_core.geometric.verification import PoseSamples
 
 MAX_SURFACE_POINTS = 2000
 MAX_CONTOUR_POINTS = 400

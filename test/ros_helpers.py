@@ -187,27 +187,27 @@ def _fake_node(argv: list[str]) -> None:
     FAKE_TRACK_FLIP, track() turns each pose by 180° about the object's z axis (a symmetric object's
     estimates flipping); with FAKE_TRACK_SCORE_FILE, track() scores its poses with the number in that file,
     read at each call (default 0.8)."""
-    import dataclasses
     import types
 
     import numpy as np
 
-    @dataclasses.dataclass(frozen=True)
-    class Detection:
-        label: str
-        box: tuple
-        score: float | None = None
-
-    class PoseEstimator:
+    class PoseEstimator:   # the interface of megapose_core.estimation.interface.PoseEstimator
         labels = os.environ.get("FAKE_LABELS", "mug").split(",")
         requires_depth = False
+        model_name, model_note = "fake", ""
 
-        @classmethod
-        def create(cls, **kwargs):
-            return cls()
+        def __init__(self, meshes_dir, mesh_units):
+            """The meshes of the labels that meshes_dir has (markers, collision objects), as the node loads them."""
+            from megapose_core.meshes import MeshDatabase, find_mesh_files
+            found = find_mesh_files(meshes_dir) if os.path.isdir(meshes_dir) else {}
+            self.mesh_db = MeshDatabase.from_folder(meshes_dir, units=mesh_units,
+                                                    labels=[l for l in self.labels if l in found]) if found else {}
 
         def mesh_extents(self, label):
             return np.array([0.1, 0.1, 0.1])
+
+        def mesh_aabb(self, label):
+            return np.array([[-0.05, -0.05, -0.05], [0.05, 0.05, 0.05]])
 
         def _pose(self, K, box):
             u, v = (box[0] + box[2]) / 2, (box[1] + box[3]) / 2
@@ -229,9 +229,8 @@ def _fake_node(argv: list[str]) -> None:
             return [types.SimpleNamespace(label=l, TCO=T, score=score, coarse_score=score, box=None, timings={},
                                           error=None) for l, T in previous]
 
-    mod = types.ModuleType("megapose_core.inference.estimator")
-    mod.Detection, mod.PoseEstimator = Detection, PoseEstimator
-    sys.modules[mod.__name__] = mod
+    from megapose_core import estimators
+    estimators.create_estimator = lambda **kwargs: PoseEstimator(kwargs["meshes_dir"], kwargs["mesh_units"])
     from megapose_ros.pose_node import main
     main(["pose_node", *argv])  # exits the process
 

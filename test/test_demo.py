@@ -17,7 +17,7 @@ from ros_helpers import REPO
 def test_demo_writes_poses_and_overlays(small_runs, tmp_path):
     out = tmp_path / "demo_out"
     domain = random.randint(100, 199)
-    cmd = [sys.executable, "-m", "megapose_core.cli.demo", "--out", str(out), "--frames", "3",
+    cmd = [sys.executable, "-m", "megapose_ros.demo", "--out", str(out), "--frames", "3",
            "--labels", "obj_000250", "--so3-grid-size", "72", "--n-refiner-iterations", "1",
            "--coarse-run-dir", str(small_runs[0]), "--refiner-run-dir", str(small_runs[1]),
            "--domain-id", str(domain), "--timeout-s", "150"]
@@ -54,7 +54,7 @@ def test_demo_writes_poses_and_overlays(small_runs, tmp_path):
 def test_demo_default_gives_real_poses(tmp_path):
     out = tmp_path / "demo_out"
     domain = random.randint(100, 199)
-    cmd = [sys.executable, "-m", "megapose_core.cli.demo", "--out", str(out), "--frames", "4", "--no-overlays",
+    cmd = [sys.executable, "-m", "megapose_ros.demo", "--out", str(out), "--frames", "4", "--no-overlays",
            "--so3-grid-size", "72", "--domain-id", str(domain), "--timeout-s", "150", "--json"]
     proc = subprocess.run(cmd, env=ros_helpers.ros_env(domain), cwd=REPO, capture_output=True, text=True, timeout=220)
     text = proc.stdout + proc.stderr
@@ -72,16 +72,17 @@ def test_demo_default_gives_real_poses(tmp_path):
 
 
 def test_missing_embedded_model_falls_back_to_geometric(monkeypatch, tmp_path):
-    from megapose_core.cli import demo
+    from megapose_core.estimators import resolve_model
+    from megapose_ros import demo
     from megapose_core.models import embedded
     monkeypatch.setattr(embedded, "embedded_run_dirs", lambda: (tmp_path / "c", tmp_path / "r"))
     model, notice = demo.resolve_model("default")
     assert model == "geometric" and "NOTICE" in notice and "no trained default model is installed" in notice
     assert demo.resolve_model("megapose-1.0-RGB") == ("megapose-1.0-RGB", None)
-    assert embedded.resolve_default_model("default", use_depth=False) == ("default", None)
+    assert resolve_model("default", use_depth=False).name == "default"
     for d in ("c", "r"):
         (tmp_path / d).mkdir()
         (tmp_path / d / "checkpoint.pth.tar").write_bytes(b"x")
     assert demo.resolve_model("default") == ("default", None)
-    assert embedded.resolve_default_model("default", use_depth=True) == ("default", None)
+    assert resolve_model("default", use_depth=True).name == "default"
     assert demo.build_parser().parse_args([]).out == demo.DEFAULT_OUT

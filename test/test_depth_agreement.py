@@ -1,10 +1,9 @@
 """The depth-agreement score and depth shift of the geometric model, on hand-made depth rows whose
-classification is known, and the box helpers against each other."""
+classification is known."""
 import pytest
 import torch
 
-from megapose_core.inference.depth_agreement import (box_iou, depth_agreement, depth_shift, grid_masked_boxes,
-                                                     masked_boxes)
+from megapose_core.geometric.depth_agreement import depth_agreement, depth_shift
 
 
 def test_agree_free_occluded_and_missing_are_told_apart():
@@ -38,21 +37,3 @@ def test_depth_shift_ignores_background_and_occluders():
     shift = depth_shift(rendered, observed, window=0.03)
     assert shift.item() == pytest.approx(0.05, abs=1e-6)
     assert depth_shift(torch.zeros(1, n), observed, 0.03).item() == 0.0   # nothing rendered: no shift
-
-
-def test_grid_boxes_equal_per_pixel_boxes_and_iou():
-    h, w = 6, 8
-    cols = torch.arange(w, dtype=torch.float64) * 2 + 10     # a crop at 2 image pixels per crop pixel
-    rows = torch.arange(h, dtype=torch.float64) * 2 + 20
-    mask = torch.zeros(2, h, w, dtype=torch.bool)
-    mask[0, 1:4, 2:7] = True
-    grid = grid_masked_boxes(mask, cols, rows, half_pixel=1.0)
-    flat = masked_boxes(mask.reshape(2, -1), cols.repeat(h), rows.repeat_interleave(w), half_pixel=1.0)
-    assert torch.equal(grid, flat)
-    assert grid[0].tolist() == [10 + 4 - 0.5, 20 + 2 - 0.5, 10 + 12 + 1.5, 20 + 6 + 1.5]
-    assert grid[1].tolist() == [0, 0, 0, 0]
-    # image pixels (half 0.5): x2 = max u + 1, as BOP boxes
-    box = masked_boxes(torch.tensor([[True, True]]), torch.tensor([3.0, 7.0]), torch.tensor([5.0, 5.0]))
-    assert box[0].tolist() == [3, 5, 8, 6]
-    a = torch.tensor([[0.0, 0.0, 10.0, 10.0], [0.0, 0.0, 0.0, 0.0]])
-    assert box_iou(a, torch.tensor([5.0, 0.0, 15.0, 10.0])).tolist() == pytest.approx([50 / 150, 0.0])

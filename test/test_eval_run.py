@@ -49,7 +49,7 @@ def test_geometric_model_on_lmo_image3_real_depth(tmp_path, lmo_dir, capsys):
     print(summary)
     assert summary["model"] == "geometric" and summary["n_targets_vsd"] == summary["n_targets"] == 8
     assert summary["n_skipped_detections"] == 0
-    assert summary["ar"] >= 0.5 and summary["ar_vsd"] > 0 and summary["ar_mssd"] > 0 and summary["ar_mspd"] > 0
+    assert summary["ar"] >= 0.78 and summary["ar_vsd"] >= 0.65 and summary["ar_mssd"] >= 0.8 and summary["ar_mspd"] >= 0.85
     # Without --depth the geometric model refuses to start, with the reason.
     assert eval_main(["run", "--bop-dir", str(lmo_dir), "--scene", "2", "--images", "3", "--out", str(tmp_path),
                       "--model", "geometric"]) == 2

@@ -11,8 +11,10 @@ import pytest
 from megapose_core.evaluation.pose_errors import mssd
 from megapose_core.evaluation.symmetries import symmetry_transformations
 from megapose_core.examples import bundled_example
-from megapose_core.inference.estimator import Detection, PoseEstimator
-from megapose_core.inference.geometric import DepthRequired, GeometricPoseEstimator
+from megapose_core.estimation.results import Detection
+from megapose_core.estimators import create_estimator
+from megapose_core.estimation.errors import DepthRequired
+from megapose_core.geometric import GeometricPoseEstimator
 
 MSSD_FRACTION = 0.2   # of the diameter: in the stricter half of BOP's MSSD thresholds (0.05 ... 0.5)
 
@@ -46,7 +48,7 @@ def lmo_image3(lmo_dir):
 
 @pytest.fixture(scope="module")
 def lmo_estimator(lmo_dir):
-    return PoseEstimator.create(lmo_dir / "models", model="geometric", use_depth=True)
+    return create_estimator(lmo_dir / "models", model="geometric", use_depth=True)
 
 
 @pytest.fixture(scope="module")
@@ -202,7 +204,7 @@ def test_input_errors(bundled, tmp_path):
     with pytest.raises(ValueError, match="depth must be"):
         est.estimate(ex.rgb, ex.K, det, depth=np.ones((240, 320), np.float32))
     with pytest.raises(DepthRequired, match="use_depth"):
-        PoseEstimator.create(ex.meshes_dir, model="geometric")
+        create_estimator(ex.meshes_dir, model="geometric")
     assert est.requires_depth
     unknown = est.estimate(ex.rgb, ex.K, [Detection("nope", ex.box)], depth=ex.frame_depth(0))[0]
     assert unknown.error is not None and "unknown label" in unknown.error
@@ -212,16 +214,17 @@ def test_default_model_with_depth_and_no_embedded_model_is_geometric(monkeypatch
     from megapose_core.models import embedded
     monkeypatch.setattr(embedded, "embedded_run_dirs", lambda: (tmp_path / "c", tmp_path / "r"))
     ex = bundled_example()
-    est = PoseEstimator.create(ex.meshes_dir, model="default", use_depth=True, so3_grid_size=72)
+    est = create_estimator(ex.meshes_dir, model="default", use_depth=True, so3_grid_size=72)
     assert isinstance(est, GeometricPoseEstimator) and est.model_name == "geometric"
+    assert "no trained default model is installed" in est.model_note
     with pytest.raises(embedded.EmbeddedModelMissing, match="geometric"):
-        PoseEstimator.create(ex.meshes_dir, model="default", use_depth=False)
+        create_estimator(ex.meshes_dir, model="default", use_depth=False)
 
 
 def test_estimate_and_track_are_batched_and_never_render(bundled, monkeypatch):
     """No renderer on the estimate and tracking paths; the coarse stage scores every grid rotation of
     every detection in one pass, and each ICP round moves all objects (or hypotheses) in one batch."""
-    from megapose_core.inference import geometric
+    from megapose_core.geometric import estimator as geometric
     ex, est = bundled
     assert est._renderer is None
     observed, aligned, verified = [], [], []

@@ -9,7 +9,7 @@ from float32_bounds import pose_update_tol, rotation_tol
 from megapose_core.geometry.rotations import (ortho6d_to_rotmat, quat_to_rotmat, rotation_angle,
                                               rotmat_to_ortho6d, rotmat_to_quat, rotvec_to_rotmat)
 from megapose_core.geometry.transforms import (apply_refiner_output, invert_T, make_T, normalize_T,
-                                               pose_update_with_reference_point, transform_points)
+                                               pose_update_with_reference_point, transform_points, twist_to_T)
 
 
 def test_ortho6d_matches_official(golden):
@@ -87,3 +87,15 @@ def test_rotation_helpers():
     pts = torch.randn(1, 10, 3, dtype=torch.float64)
     back = transform_points(invert_T(T), transform_points(T, pts))
     assert torch.allclose(back, pts)
+
+
+def test_twist_to_T_is_the_rotation_vector_exponential():
+    from scipy.spatial.transform import Rotation
+    rng = np.random.default_rng(0)
+    x = np.concatenate((rng.normal(size=(20, 3)) * 0.5, rng.normal(size=(20, 3))), 1)
+    x[0, :3] = 0                                                        # identity rotation
+    x[1, :3] = [1e-9, 0, 0]                                             # tiny angle
+    x[2, :3] = [np.pi - 1e-6, 0, 0]                                     # close to 180°
+    T = twist_to_T(x)
+    assert np.allclose(T[:, :3, :3], Rotation.from_rotvec(x[:, :3]).as_matrix(), atol=1e-12)
+    assert np.allclose(T[:, :3, 3], x[:, 3:]) and np.allclose(T[:, 3], [0, 0, 0, 1])

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from megapose_core.cli.infer import main as infer_main
-from megapose_core.inference.estimator import PoseEstimator
+from megapose_core.estimators import create_estimator
 from megapose_core.models import NAMED_MODELS, random_pose_model, save_run_dir
 
 
@@ -36,15 +36,15 @@ def example(tmp_path, lmo_dir):
 
 
 def test_named_models_resolve_with_official_settings(models_dir, lmo_dir):
-    est = PoseEstimator.create(lmo_dir / "models", model="megapose-1.0-RGB-multi-hypothesis", models_dir=models_dir,
-                               labels=["obj_000005"], dtype="fp32")
+    est = create_estimator(lmo_dir / "models", model="megapose-1.0-RGB-multi-hypothesis", models_dir=models_dir,
+                           labels=["obj_000005"], dtype="fp32")
     spec = NAMED_MODELS["megapose-1.0-RGB-multi-hypothesis"]
     assert est.settings.n_pose_hypotheses == spec.n_pose_hypotheses == 5
     assert est.settings.n_refiner_iterations == 5 and est.settings.so3_grid_size == 576
     assert est.coarse_model.kind == "coarse" and est.refiner_model.kind == "refiner"
     with pytest.raises(FileNotFoundError, match="never downloads"):
-        PoseEstimator.create(lmo_dir / "models", model="megapose-1.0-RGBD", models_dir=models_dir,
-                             labels=["obj_000005"])
+        create_estimator(lmo_dir / "models", model="megapose-1.0-RGBD", models_dir=models_dir,
+                         labels=["obj_000005"])
 
 
 def test_infer_cli_writes_official_outputs(example, models_dir, capsys):

@@ -12,7 +12,7 @@ import yaml
 
 from megapose_core.examples import bundled_example
 from megapose_ros.client import PoseNodeClient, PoseNodeProcess, ros_process_env
-from megapose_ros.pose_node import LIVE_PARAMETERS, NAMESPACED_DEFAULTS, PARAMETERS
+from megapose_ros.parameters import LIVE_PARAMETERS, NAMESPACED_DEFAULTS, PARAMETERS, STRING_ARRAY
 from ros_helpers import REPO
 
 NODE_EXE = REPO / "install" / "megapose_ros" / "lib" / "megapose_ros" / "pose_node"
@@ -20,12 +20,12 @@ SHARE = REPO / "install" / "megapose_ros" / "share" / "megapose_ros"
 
 
 def test_params_file_lists_every_parameter_with_its_default():
-    from rclpy.parameter import Parameter
     for path in (REPO / "config" / "pose_node.yaml", SHARE / "config" / "pose_node.yaml"):
         text = path.read_text()
         values = yaml.safe_load(text)["/**"]["ros__parameters"]
-        for name, (default, _) in PARAMETERS.items():
-            if default is Parameter.Type.STRING_ARRAY or name in NAMESPACED_DEFAULTS:
+        for name, p in PARAMETERS.items():
+            default = p.default
+            if default == STRING_ARRAY or name in NAMESPACED_DEFAULTS:
                 assert f"# {name}:" in text and name not in values   # documented, unset by default
             else:
                 assert name in values and values[name] == default and type(values[name]) is type(default), name

@@ -1,7 +1,6 @@
 """Symmetries of meshes and the equivalent pose nearest the previous one, on LM-O's real ground truth."""
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,8 +8,6 @@ import pytest
 from megapose_core.object_symmetries import (ObjectSymmetries, SymmetricPoseFilter, load_symmetries,
                                              nearest_equivalent_pose, rotation_angle, symmetries_from_model_info)
 
-LMO = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "lmo"
-needs_lmo = pytest.mark.skipif(not (LMO / "models" / "models_info.json").is_file(), reason="needs ../shared/data/lmo")
 
 
 def _rot(axis, angle):
@@ -25,12 +22,12 @@ def _pose(R, t):
     return T
 
 
-def _lmo_gt(obj_id, max_step_deg=5.0):
+def _lmo_gt(lmo_dir, obj_id, max_step_deg=5.0):
     """[N, 4, 4] ground-truth poses (metres) of `obj_id` over LM-O scene 2, in image order, made a dense
     trajectory (as a 30 Hz camera sees it) by interpolating between annotated images (slerp, linear
     translation) so that no step turns more than `max_step_deg`: the annotated images are up to 170° apart."""
     from scipy.spatial.transform import Rotation, Slerp
-    gt = json.loads((LMO / "test" / "000002" / "scene_gt.json").read_text())
+    gt = json.loads((lmo_dir / "test" / "000002" / "scene_gt.json").read_text())
     poses = []
     for im in sorted(gt, key=int):
         for o in gt[im]:
@@ -48,14 +45,13 @@ def _lmo_gt(obj_id, max_step_deg=5.0):
     return np.stack(dense)
 
 
-@needs_lmo
-def test_loads_bop_symmetries_beside_the_meshes():
-    syms = load_symmetries(LMO / "models", [f"obj_{i:06d}" for i in (1, 5, 6, 8, 9, 10, 11, 12)])
+def test_loads_bop_symmetries_beside_the_meshes(lmo_dir):
+    syms = load_symmetries(lmo_dir / "models", [f"obj_{i:06d}" for i in (1, 5, 6, 8, 9, 10, 11, 12)])
     assert sorted(syms) == ["obj_000010", "obj_000011"]   # eggbox and glue: one 180° turn each
     S = syms["obj_000011"].discrete
     assert S.shape == (2, 4, 4) and np.allclose(S[0], np.eye(4))   # identity and the half turn (its own inverse)
     assert np.allclose(S[1] @ S[1], np.eye(4), atol=1e-12)   # 178.5° as measured, made exact
-    measured = np.asarray(json.loads((LMO / "models" / "models_info.json").read_text())["11"]["symmetries_discrete"][0])
+    measured = np.asarray(json.loads((lmo_dir / "models" / "models_info.json").read_text())["11"]["symmetries_discrete"][0])
     assert rotation_angle(measured.reshape(4, 4)[:3, :3], S[1][:3, :3]) < math.radians(1.6)
     assert np.allclose(S[1][:3, :3].T @ S[1][:3, :3], np.eye(3), atol=1e-12)
     assert S[1][:3, 3] == pytest.approx([-0.262139e-3, -0.197966e-3, 0.0], abs=2e-6)   # mm -> m
@@ -107,15 +103,14 @@ def test_continuous_axis_in_closed_form_with_offset():
     del pts
 
 
-@needs_lmo
 @pytest.mark.parametrize("obj_id", [10, 11])
-def test_flipping_estimates_of_a_symmetric_object_give_a_pose_without_jumps(obj_id):
+def test_flipping_estimates_of_a_symmetric_object_give_a_pose_without_jumps(lmo_dir, obj_id):
     """LM-O scene 2 ground truth of the eggbox / glue (200 annotated images of a moving camera, densified)
     as the estimates of a tracker, each turned by the object's 180° symmetry at random (what a render-and-compare estimate
     may return), plus 0.5° of noise: the published poses follow the truth, none jumps."""
     label = f"obj_{obj_id:06d}"
-    sym = load_symmetries(LMO / "models", [label])[label]
-    truth = _lmo_gt(obj_id)
+    sym = load_symmetries(lmo_dir / "models", [label])[label]
+    truth = _lmo_gt(lmo_dir, obj_id)
     rng = np.random.default_rng(obj_id)
     flips = rng.random(len(truth)) < 0.5
     flips[0] = False
@@ -154,7 +149,7 @@ def test_score_and_icp_see_equivalent_poses_alike(tmp_path):
     import torch
     import trimesh
 
-    from megapose_core.inference.estimator import PoseEstimator
+    from megapose_core.estimators import create_estimator
     from megapose_core.inference.stages import Observation, score_poses
     box = trimesh.creation.box(extents=(80.0, 60.0, 40.0))
     box.visual.vertex_colors = np.tile([200, 120, 40, 255], (len(box.vertices), 1))
@@ -162,7 +157,7 @@ def test_score_and_icp_see_equivalent_poses_alike(tmp_path):
     (tmp_path / "symmetries.yaml").write_text(
         "box: {symmetries_discrete: [[-1, 0, 0, 0,  0, -1, 0, 0,  0, 0, 1, 0,  0, 0, 0, 1]]}\n")
     half_turn = load_symmetries(tmp_path, ["box"])["box"].discrete[1]
-    est = PoseEstimator.create(tmp_path, model="random:resnet18_width=0.25", so3_grid_size=72)
+    est = create_estimator(tmp_path, model="random:resnet18_width=0.25", so3_grid_size=72)
     K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
     T = _pose(_rot([0.3, 1.0, 0.2], 0.8), [0.02, -0.01, 0.5])
     other = T @ _pose(_rot([1, 0, 0], math.pi / 2), [0, 0, 0])   # not a symmetry of the box

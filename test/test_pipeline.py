@@ -13,7 +13,9 @@ import torch
 
 from megapose_core.geometry.transforms import apply_refiner_output, normalize_T
 from megapose_core.hypotheses import load_so3_grid, poses_from_boxes_autodepth
-from megapose_core.inference.estimator import Detection, InferenceSettings, PoseEstimator
+from megapose_core.estimation.results import Detection
+from megapose_core.estimators import create_estimator
+from megapose_core.inference import InferenceSettings, NetworkPoseEstimator
 from megapose_core.meshes import MeshDatabase
 from megapose_core.models import random_pose_model
 
@@ -58,7 +60,7 @@ def known_estimator(scene, renderer):
     _, _, _, db = scene
     coarse = constant_network("coarse", torch.tensor([0.7]))
     refiner = constant_network("refiner", NET_OUT[0])
-    return PoseEstimator(db, coarse, refiner, InferenceSettings(so3_grid_size=72, n_refiner_iterations=3),
+    return NetworkPoseEstimator(db, coarse, refiner, InferenceSettings(so3_grid_size=72, n_refiner_iterations=3),
                          renderer=renderer)
 
 
@@ -128,7 +130,7 @@ def test_multi_hypothesis_keeps_the_best_rescored(scene, renderer):
     rgb, K, dets, db = scene
     coarse = random_pose_model("coarse", seed=3, backbone_str="vanilla_resnet18")
     refiner = constant_network("refiner", NET_OUT[0])
-    est = PoseEstimator(db, coarse, refiner, InferenceSettings(so3_grid_size=72, n_refiner_iterations=1,
+    est = NetworkPoseEstimator(db, coarse, refiner, InferenceSettings(so3_grid_size=72, n_refiner_iterations=1,
                                                               n_pose_hypotheses=3), renderer=renderer)
     res = est.estimate(rgb, K, dets[:1])[0]
     assert res.ok and 0 <= res.score <= 1
@@ -141,7 +143,7 @@ def test_fp32_and_bf16_agree(scene, renderer):
     refiner = random_pose_model("refiner", seed=6, backbone_str="vanilla_resnet18")
     with torch.no_grad():
         refiner.pose_fc.weight.mul_(5)   # a refiner whose updates depend on the input
-    est = PoseEstimator(db, coarse, refiner, InferenceSettings(so3_grid_size=72, refiner_chunk=8), renderer=renderer)
+    est = NetworkPoseEstimator(db, coarse, refiner, InferenceSettings(so3_grid_size=72, refiner_chunk=8), renderer=renderer)
     start = est.estimate(rgb, K, dets[:1], n_refiner_iterations=0)[0]
     fp32 = est.track(rgb, K, [(start.label, start.TCO)], n_refiner_iterations=1)[0]
     moved = np.linalg.norm(fp32.TCO[:3, 3] - start.TCO[:3, 3])
@@ -162,7 +164,7 @@ def test_track_score_read_from_the_refiner_input_equals_a_separate_scoring(scene
     rgb, K, dets, db = scene
     coarse = random_pose_model("coarse", seed=3, backbone_str="resnet18_width=0.25").eval()
     refiner = random_pose_model("refiner", seed=4, backbone_str="resnet18_width=0.25").eval()
-    est = PoseEstimator(db, coarse, refiner, InferenceSettings(so3_grid_size=72), renderer=renderer)
+    est = NetworkPoseEstimator(db, coarse, refiner, InferenceSettings(so3_grid_size=72), renderer=renderer)
     assert est.scorer_reads_refiner_input
     start = est.estimate(rgb, K, dets, n_refiner_iterations=0)
     previous = [(r.label, r.TCO) for r in start]
@@ -187,14 +189,14 @@ def test_track_score_read_from_the_refiner_input_equals_a_separate_scoring(scene
 
 def test_random_model_of_a_named_backbone(lmo_dir):
     """model='random:<backbone>' builds random networks of that backbone (for timing small networks)."""
-    est = PoseEstimator.create(lmo_dir / "models", labels=["obj_000005"], model="random:resnet18_width=0.25",
-                               dtype="fp32")
+    est = create_estimator(lmo_dir / "models", labels=["obj_000005"], model="random:resnet18_width=0.25",
+                           dtype="fp32")
     assert est.coarse_model.backbone_str == est.refiner_model.backbone_str == "resnet18_width=0.25"
     assert est.coarse_model.n_input_channels == 9 and est.refiner_model.n_input_channels == 27
     assert est.scorer_reads_refiner_input
     from megapose_core.models.config import ConfigError
     with pytest.raises(ConfigError, match="width"):
-        PoseEstimator.create(lmo_dir / "models", labels=["obj_000005"], model="random:resnet18_width=0.3")
+        create_estimator(lmo_dir / "models", labels=["obj_000005"], model="random:resnet18_width=0.3")
 
 
 def test_short_openmp_spin_is_set_before_torch_and_never_over_a_users_choice():

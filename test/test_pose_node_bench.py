@@ -8,7 +8,7 @@ import pytest
 
 @pytest.mark.timeout(240)
 def test_node_benchmark_short_run(tmp_path, monkeypatch):
-    from megapose_core.benchmarks import node as bench_node
+    from megapose_ros.benchmarks import node as bench_node
     from megapose_core.models import random_pose_model, save_run_dir
     save_run_dir(random_pose_model("coarse", seed=1, backbone_str="vanilla_resnet18"), tmp_path / "c")
     save_run_dir(random_pose_model("refiner", seed=2, backbone_str="vanilla_resnet18"), tmp_path / "r")
@@ -44,7 +44,7 @@ def test_node_benchmark_short_run(tmp_path, monkeypatch):
 def test_first_pose_phase_on_a_multi_object_lmo_frame(monkeypatch, lmo_dir):
     """The geometric model on LM-O image 3: the first pose after one object's estimate, all objects later."""
     import json
-    from megapose_core.benchmarks import node as bench_node
+    from megapose_ros.benchmarks import node as bench_node
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     parser = argparse.ArgumentParser()
     bench_node.add_arguments(parser)

@@ -1,10 +1,8 @@
 """Pose node pieces without networks: optional detections in the stamp sync, the mailbox priority, tracking
-frames without detections, the new parameters (checks and what reaches PoseEstimator.create), the
+frames without detections, the new parameters (checks and what reaches create_estimator), the
 message round trips used by the node's clients."""
 import random
-import sys
 import time
-import types
 from types import SimpleNamespace
 
 import numpy as np
@@ -165,6 +163,9 @@ class Estimator:
     def mesh_extents(self, label):
         return np.array([0.1, 0.1, 0.1])
 
+    def mesh_aabb(self, label):
+        return np.array([[-0.05] * 3, [0.05] * 3])
+
     def estimate(self, rgb, K, detections, depth=None, n_refiner_iterations=5):
         self.calls.append("estimate")
         T = np.eye(4)
@@ -239,7 +240,8 @@ def make_node(ctx, **params):
     ({"n_pose_hypotheses": -1}, "n_pose_hypotheses must be >= 0"),
     ({"dtype": "fp16"}, "dtype must be auto, fp32 or bf16"),
     ({"detections_timeout_s": -0.5}, "detections_timeout_s must be >= 0"),
-    ({"model": "geometric"}, "model geometric scores poses against the depth image: set use_depth:=true"),
+    ({"model": "geometric"}, "model 'geometric' scores poses against the depth image: it needs depth .the node: "
+                             "use_depth:=true"),
 ])
 def test_bad_parameters_are_refused(rclpy_context, params, match):
     from megapose_ros.pose_node import ConfigError
@@ -249,7 +251,7 @@ def test_bad_parameters_are_refused(rclpy_context, params, match):
 
 def test_grid_sizes_match_the_core():
     from megapose_core.hypotheses import SO3_GRID_SIZES
-    from megapose_ros.pose_node import SO3_GRID_SIZES as NODE_SIZES
+    from megapose_ros.parameters import SO3_GRID_SIZES as NODE_SIZES
     assert set(NODE_SIZES) == set(SO3_GRID_SIZES) | {512}
 
 
@@ -265,16 +267,14 @@ def test_parameters_reach_the_estimator(rclpy_context, monkeypatch, params, expe
     got = {}
 
     class FakeEstimator:
-        labels, requires_depth, model_name = ["mug"], False, "fake-model"
+        labels, requires_depth, model_name, model_note, mesh_db = ["mug"], False, "fake-model", "", {}
 
-        @classmethod
-        def create(cls, **kwargs):
-            got.update(kwargs)
-            return cls()
+    def create_estimator(**kwargs):
+        got.update(kwargs)
+        return FakeEstimator()
 
-    fake = types.ModuleType("megapose_core.inference.estimator")
-    fake.PoseEstimator, fake.Detection = FakeEstimator, SimpleNamespace
-    monkeypatch.setitem(sys.modules, fake.__name__, fake)
+    from megapose_core import estimators
+    monkeypatch.setattr(estimators, "create_estimator", create_estimator)
     node = make_node(rclpy_context, meshes_dir="/nonexistent", **params)
     try:
         deadline = time.monotonic() + 20
@@ -305,15 +305,10 @@ def test_image_streams_keep_a_short_dds_queue(rclpy_context, monkeypatch, reliab
     from megapose_ros.pose_node import IMAGE_QUEUE_DEPTH
 
     class FakeEstimator:
-        labels, requires_depth, model_name = ["mug"], True, "fake-model"
+        labels, requires_depth, model_name, model_note, mesh_db = ["mug"], True, "fake-model", "", {}
 
-        @classmethod
-        def create(cls, **kwargs):
-            return cls()
-
-    fake = types.ModuleType("megapose_core.inference.estimator")
-    fake.PoseEstimator, fake.Detection = FakeEstimator, SimpleNamespace
-    monkeypatch.setitem(sys.modules, fake.__name__, fake)
+    from megapose_core import estimators
+    monkeypatch.setattr(estimators, "create_estimator", lambda **kwargs: FakeEstimator())
     node = make_node(rclpy_context, meshes_dir="/nonexistent", use_depth=True, reliable_qos=reliable)
     try:
         def input_qos():   # the subscriptions are created on activation, after the model is ready

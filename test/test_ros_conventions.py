@@ -205,6 +205,9 @@ class _HoleEstimator:
     def mesh_extents(self, label):
         return np.array([0.1, 0.1, 0.1])
 
+    def mesh_aabb(self, label):
+        return np.array([[-0.05] * 3, [0.05] * 3])
+
     def estimate(self, rgb, K, detections, depth=None, n_refiner_iterations=5):
         self.estimated.append([d.label for d in detections])
         out = []
@@ -279,8 +282,8 @@ def test_demo_without_the_environment_says_what_to_source(tmp_path):
 
 
 def test_bench_node_says_why_first_pose_is_missing(monkeypatch, capsys):
-    from megapose_core.benchmarks import node as bench_node
-    monkeypatch.setattr(bench_node, "_lmo_frame", lambda data: None)
+    from megapose_ros.benchmarks import node as bench_node
+    monkeypatch.setattr(bench_node, "lmo_frame", lambda data: None)
     out = bench_node.first_pose_phase(types.SimpleNamespace(data="/nowhere"), "geometric", True, True)
     assert out["first_pose_s"] is None and out["all_objects_s"] is None
     assert "no LM-O data" in out["first_pose_skipped"]

@@ -1,14 +1,14 @@
-"""Batched point-to-plane ICP of sparse viewpoint points (``megapose_core.inference.sparse_icp``): the
-twist exponential against scipy, recovery of known offsets on the bundled example's depth, batching that
-changes nothing, the depth lookup, and the no-match case."""
+"""Batched point-to-plane ICP of sparse viewpoint points (``megapose_core.geometric.sparse_icp``):
+recovery of known offsets on the bundled example's depth, batching that changes nothing, and the no-match
+case."""
 import numpy as np
 import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
 from megapose_core.examples import bundled_example
-from megapose_core.inference.sparse_icp import align_points_to_depth, observed_depth_at, twist_to_T
-from megapose_core.inference.sparse_viewpoints import SparseViewpointSet, ViewpointSettings
+from megapose_core.geometric.sparse_icp import align_points_to_depth
+from megapose_core.geometric.sparse_viewpoints import SparseViewpointSet, ViewpointSettings
 from megapose_core.meshes import MeshDatabase
 
 
@@ -26,29 +26,6 @@ def scene(tmp_path_factory):
     labels = [o["label"] for o in objs]
     T_gt = np.stack([np.asarray(o["TCO"]) for o in objs])
     return ex, vs, labels, T_gt
-
-
-def test_twist_to_T_is_the_rotation_vector_exponential():
-    rng = np.random.default_rng(0)
-    x = np.concatenate((rng.normal(size=(20, 3)) * 0.5, rng.normal(size=(20, 3))), 1)
-    x[0, :3] = 0                                                        # identity rotation
-    x[1, :3] = [1e-9, 0, 0]                                             # tiny angle
-    x[2, :3] = [np.pi - 1e-6, 0, 0]                                     # close to 180°
-    T = twist_to_T(x)
-    assert np.allclose(T[:, :3, :3], Rotation.from_rotvec(x[:, :3]).as_matrix(), atol=1e-12)
-    assert np.allclose(T[:, :3, 3], x[:, 3:]) and np.allclose(T[:, 3], [0, 0, 0, 1])
-
-
-def test_observed_depth_at_reads_the_pixel_under_each_point():
-    depth = torch.zeros(4, 5)
-    depth[2, 3] = 1.5
-    depth[1, 1] = float("nan")
-    K = torch.tensor([[10.0, 0, 2], [0, 10.0, 2], [0, 0, 1]])
-    # A point on pixel (u=3, v=2); one on a NaN pixel; one behind the camera; one outside the image.
-    pts = torch.tensor([[[0.1 * 1.4, 0.0, 1.4], [-0.1, -0.1, 1.0], [0.0, 0.0, -1.0], [5.0, 0.0, 1.0]]])
-    obs = observed_depth_at(pts, depth, K)
-    assert obs.depth.tolist() == [[1.5, 0.0, 0.0, 0.0]]
-    assert (obs.u[0, 0], obs.v[0, 0]) == (3, 2) and obs.inside.tolist() == [[True, True, False, False]]
 
 
 def _perturbed(T_gt: np.ndarray, seed: int) -> np.ndarray:

@@ -1,5 +1,5 @@
 """Scores from sparse viewpoint points on the bundled example (the coarse score of
-``megapose_core.inference.sparse_scores`` and the tracking step's verification of the same points):
+``megapose_core.geometric.sparse_scores`` and the tracking step's verification of the same points):
 high at the true poses, low for a lost object (free space), an occluded one (a wall in front) or a pose
 off by a few centimetres; the box factor of the coarse score."""
 import numpy as np
@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from megapose_core.examples import bundled_example
-from megapose_core.inference.pose_samples import samples_from_view_points
-from megapose_core.inference.sparse_scores import coarse_scores, observe_view_points, visible_boxes
-from megapose_core.inference.sparse_viewpoints import SparseViewpointSet
-from megapose_core.inference.verification import VerificationSettings, observation, verify
+from megapose_core.geometric.pose_samples import samples_from_view_points
+from megapose_core.geometric.sparse_scores import coarse_scores, observe_view_points, visible_boxes
+from megapose_core.geometric.sparse_viewpoints import SparseViewpointSet
+from megapose_core.geometric.verification import VerificationSettings, frame_of, verify
 from megapose_core.meshes import MeshDatabase
 
 
@@ -41,7 +41,7 @@ def _track_scores(scene, T, depth):
     ex, vs, idx, _, _ = scene
     K = torch.tensor(ex.K, dtype=torch.float32)
     samples = samples_from_view_points(vs.view_points(idx, T), K, vs.label_has_colors(idx))
-    return verify(samples, observation(depth, ex.frame_rgb(0), ex.K), None, VerificationSettings(depth_tau=0.01)).score
+    return verify(samples, frame_of(depth, ex.frame_rgb(0), ex.K), None, VerificationSettings(depth_tau=0.01)).score
 
 
 def test_true_poses_score_high_and_their_boxes_match(scene):

@@ -1,4 +1,4 @@
-"""Sparse viewpoint models (``megapose_core.inference.sparse_viewpoints``) against renders of the same mesh
+"""Sparse viewpoint models (``megapose_core.geometric.sparse_viewpoints``) against renders of the same mesh
 (an independent reference: the GL rasteriser): visible points lie on the rendered surface, contour points on
 the rendered silhouette's outline with outward directions; the disk cache; the batched gather."""
 import numpy as np
@@ -7,7 +7,7 @@ import torch
 from scipy.ndimage import binary_erosion, distance_transform_edt, gaussian_filter
 
 from megapose_core.examples import bundled_example
-from megapose_core.inference import sparse_viewpoints as sv
+from megapose_core.geometric import sparse_viewpoints as sv
 from megapose_core.meshes import MeshDatabase, load_mesh
 
 SMALL = sv.ViewpointSettings(sphere_subdivisions=1, n_points=256, n_contour=64, n_dense=30000)

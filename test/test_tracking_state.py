@@ -35,6 +35,9 @@ class FakeEstimator:
     def mesh_extents(self, label):
         return EXTENTS[label]
 
+    def mesh_aabb(self, label):
+        return np.stack((-EXTENTS[label] / 2, EXTENTS[label] / 2))
+
     def _result(self, label, TCO, box=None):
         return SimpleNamespace(label=label, TCO=TCO.copy(), coarse_score=0.5, score=self.scores.get(label, 0.9),
                                box=box, timings={}, error=self.errors.get(label))

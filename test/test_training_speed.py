@@ -12,9 +12,10 @@ import yaml
 
 from megapose_core.examples import bundled_example
 from megapose_core.geometry.crops import crop_geometry, crop_rgbd
-from megapose_core.inference.estimator import PoseEstimator, parse_random_model
+from megapose_core.estimators import create_estimator
+from megapose_core.inference import parse_random_model
 from megapose_core.inference.network_inputs import REFINER_RGB_LAYOUT, build_network_inputs
-from megapose_core.inference.runtime import cpu_has_fast_bf16
+from megapose_core.runtime import cpu_has_fast_bf16
 from megapose_core.inference.stages import layout_of, shares_view0_input
 from megapose_core.meshes import MeshDatabase
 from megapose_core.models import ConfigError, config_from_dict, create_pose_model, load_pose_model
@@ -101,8 +102,8 @@ def test_random_model_names_carry_a_crop_size():
 
 def test_a_small_crop_model_runs_the_whole_pipeline():
     ex = bundled_example()
-    est = PoseEstimator.create(ex.meshes_dir, model=f"random:{EMBEDDED_BACKBONE}@120x160", so3_grid_size=72,
-                               num_threads=2)
+    est = create_estimator(ex.meshes_dir, model=f"random:{EMBEDDED_BACKBONE}@120x160", so3_grid_size=72,
+                           num_threads=2)
     assert layout_of(est.coarse_model).crop_hw == (120, 160) and est.refiner_layout.crop_hw == (120, 160)
     assert est.scorer_reads_refiner_input   # the coarse input is view 0 of the refiner's, at the small size too
     out = est.estimate(ex.rgb, ex.K, [(ex.label, ex.box)], n_refiner_iterations=1)

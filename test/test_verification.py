@@ -14,9 +14,10 @@ import torch
 from scipy.spatial import cKDTree
 
 from megapose_core.evaluation.bop_io import read_ply_vertices
-from megapose_core.inference.estimator import Detection, PoseEstimator
-from megapose_core.inference.pose_samples import samples_from_view_points
-from megapose_core.inference.verification import Observation, PoseSamples, observation, verify
+from megapose_core.estimation.results import Detection
+from megapose_core.estimators import create_estimator
+from megapose_core.geometric.pose_samples import samples_from_view_points
+from megapose_core.geometric.verification import Frame, PoseSamples, frame_of, verify
 from render_samples import outline_of_render, samples_from_renders
 
 SCORE_THRESHOLD = 0.3       # the node's default score_threshold
@@ -30,7 +31,7 @@ WALL_Z, FACE_Z, HALF = 1.0, 0.95, 0.05
 RED, GREEN, GREY = (0.8, 0.15, 0.15), (0.15, 0.8, 0.15), (0.5, 0.5, 0.5)
 
 
-def _scene(occluder: bool = False) -> Observation:
+def _scene(occluder: bool = False) -> Frame:
     """Wall at 1 m, the red face at 0.95 m centred on the optical axis; optionally a grey bar at 0.8 m
     over the face's left edge."""
     depth = np.full((H, W), WALL_Z, np.float32)
@@ -40,7 +41,7 @@ def _scene(occluder: bool = False) -> Observation:
     rgb[120 - half_px:120 + half_px, 160 - half_px:160 + half_px] = (np.array(RED) * 255).astype(np.uint8)
     if occluder:
         depth[:, 160 - half_px - 8:160 - half_px + 8] = 0.8
-    return observation(depth, rgb, K_SYN)
+    return frame_of(depth, rgb, K_SYN)
 
 
 def _square_samples(centre_xy, z, color, has_color=True) -> PoseSamples:
@@ -96,7 +97,7 @@ def test_outline_cut_by_the_image_border_is_not_counted():
     x = -160 / 500 * FACE_Z            # the face's centre on the image's left column
     depth = np.full((H, W), WALL_Z, np.float32)
     depth[94:147, :27] = FACE_Z
-    v = verify(_square_samples((x, 0), FACE_Z, RED, has_color=False), observation(depth, np.zeros((H, W, 3), np.uint8), K_SYN))
+    v = verify(_square_samples((x, 0), FACE_Z, RED, has_color=False), frame_of(depth, np.zeros((H, W, 3), np.uint8), K_SYN))
     assert 40 <= v.n_contour[0] <= 75 and v.outline[0] > 0.9
 
 
@@ -151,7 +152,7 @@ def lmo_image3(lmo_dir):
 
 @pytest.fixture(scope="module")
 def lmo_estimator(lmo_dir):
-    return PoseEstimator.create(lmo_dir / "models", model="geometric", use_depth=True)
+    return create_estimator(lmo_dir / "models", model="geometric", use_depth=True)
 
 
 def _adds_over_diameter(lmo_dir, label, T, T_gt) -> float:
@@ -291,7 +292,7 @@ def test_view_point_samples_confirm_a_rendered_object(lmo_image3, lmo_estimator)
     rgb = np.full((H, W, 3), 90, np.uint8)
     mask = z > 0
     rgb[mask] = (rendered.rgb[0].permute(1, 2, 0).numpy()[mask] * 255).astype(np.uint8)
-    obs = observation(depth, rgb, K)
+    obs = frame_of(depth, rgb, K)
     vps = lmo_estimator.viewpoints
     idx = vps.label_indices([label, label])
     S = T.copy()

@@ -7,13 +7,14 @@ with the package.
 """
 from __future__ import annotations
 
-import json
 import resource
 import statistics
 import time
 from pathlib import Path
 
 import numpy as np
+
+from .lmo_scene import lmo_frame, lmo_image3_box, lmo_image3_poses
 
 
 def add_arguments(parser) -> None:
@@ -38,25 +39,12 @@ def add_arguments(parser) -> None:
 
 
 def _lmo_scene(data: str | None):
-    from .node import shared_dir_candidates
-    candidates = shared_dir_candidates(data)
-    for c in candidates:
-        if c and (Path(c) / "data/lmo/test/000002/rgb/000003.png").is_file():
-            root = Path(c) / "data/lmo"
-            import cv2
-            rgb = cv2.imread(str(root / "test/000002/rgb/000003.png"))[:, :, ::-1].copy()
-            cam = json.loads((root / "test/000002/scene_camera.json").read_text())["3"]
-            gt = json.loads((root / "test/000002/scene_gt.json").read_text())["3"]
-            info = json.loads((root / "test/000002/scene_gt_info.json").read_text())["3"]
-            k = next(i for i, g in enumerate(gt) if g["obj_id"] == 5)
-            x, y, w, h = info[k]["bbox_obj"]
-            T = np.eye(4)
-            T[:3, :3] = np.array(gt[k]["cam_R_m2c"]).reshape(3, 3)
-            T[:3, 3] = np.array(gt[k]["cam_t_m2c"]) / 1000
-            depth = (cv2.imread(str(root / "test/000002/depth/000003.png"), cv2.IMREAD_UNCHANGED).astype(np.float32)
-                     * float(cam.get("depth_scale", 1.0)) / 1000)
-            return (root / "models", "obj_000005", rgb, depth, np.array(cam["cam_K"]).reshape(3, 3),
-                    (x, y, x + w, y + h), T, "lmo")
+    scene = lmo_frame(data)
+    if scene is not None:
+        meshes_dir, rgb, depth, K, _ = scene
+        label = "obj_000005"
+        return (meshes_dir, label, rgb, depth, K, lmo_image3_box(meshes_dir, label),
+                lmo_image3_poses(meshes_dir, [label])[label], "lmo")
     from ..examples import bundled_example
     ex = bundled_example()
     return ex.meshes_dir, ex.label, ex.rgb, ex.frame_depth(0), ex.K, ex.box, ex.TCO, "bundled"
@@ -66,15 +54,14 @@ def _track_all_objects(meshes_dir: Path, args, threads: int) -> dict:
     """Geometric model: one tracking step of every object of LM-O image 3 that is at least 30 % visible (7),
     all in one call, from their GT poses moved by a few millimetres: ``track_objects_ms`` (median) and
     ``track_ms_per_object``."""
-    from ..inference.estimator import PoseEstimator
-    from .node import _lmo_frame, lmo_image3_poses
-    _, rgb, depth, K, boxes = _lmo_frame(args.data)
+    from ..estimators import create_estimator
+    _, rgb, depth, K, boxes = lmo_frame(args.data)
     labels = [label for label, _ in boxes]
     previous = []
     for label, T in lmo_image3_poses(meshes_dir, labels).items():
         T[:3, 3] += [0.003, -0.002, 0.004]
         previous.append((label, T))
-    est = PoseEstimator.create(meshes_dir, model="geometric", use_depth=True, labels=labels, num_threads=threads)
+    est = create_estimator(meshes_dir, model="geometric", use_depth=True, labels=labels, num_threads=threads)
     times = []
     for i in range(args.track_steps + 3):
         t = time.perf_counter()
@@ -96,9 +83,10 @@ def cpu_flags() -> str:
 
 
 def run(args) -> dict:
-    from ..inference.estimator import Detection, PoseEstimator
-    from ..inference.runtime import configure_runtime, resolve_dtype
-    from ..models.embedded import GEOMETRIC_NAME, embedded_model_installed
+    from ..estimation.results import Detection
+    from ..estimators import GEOMETRIC_NAME, create_estimator
+    from ..models.embedded import embedded_model_installed
+    from ..runtime import configure_runtime
 
     threads = configure_runtime(args.threads)
     meshes_dir, label, rgb, depth, K, box, TCO_gt, scene = _lmo_scene(args.data)
@@ -106,19 +94,16 @@ def run(args) -> dict:
     if model == "auto":
         model = "default" if embedded_model_installed() else "random"
     settings = {} if args.n_refiner_iterations is None else {"n_refiner_iterations": args.n_refiner_iterations}
-    est = PoseEstimator.create(meshes_dir, model=model, models_dir=args.models_dir, device=args.device,
+    est = create_estimator(meshes_dir, model=model, models_dir=args.models_dir, device=args.device,
                                labels=[label], dtype=args.dtype, num_threads=threads,
                                so3_grid_size=args.so3_grid_size, compile=args.compile,
                                coarse_run_dir=args.coarse_run_dir, refiner_run_dir=args.refiner_run_dir,
                                use_depth=model == GEOMETRIC_NAME, **settings)
     if not est.requires_depth:
         depth = None   # the networks of an RGB model would not read it
-    refiner = getattr(est, "refiner_model", None)
+    facts = est.describe()
     result = {"benchmark": "pipeline", "device": args.device, "scene": scene, "model": est.model_name,
-              "backbone": refiner.backbone_str if refiner is not None else None, "threads": threads,
-              "cpu": cpu_flags(),
-              "dtype": ("bf16" if resolve_dtype(args.dtype, args.device) is not None else "fp32")
-              if refiner is not None else None,
+              "backbone": facts.get("backbone"), "threads": threads, "cpu": cpu_flags(), "dtype": facts.get("dtype"),
               "so3_grid_size": args.so3_grid_size, "compiled": bool(args.compile)}
     # Tracking: 1 refiner iteration (4 renders) + the coarse score (1 render), from a pose near GT.
     start = TCO_gt.copy()

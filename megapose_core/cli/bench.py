@@ -1,7 +1,8 @@
 """``megapose-bench``: speed and memory benchmarks that print one JSON line (never timed tests).
 
-Each sub-command lives in ``megapose_core/benchmarks/<name>.py`` as ``add_arguments(parser)`` and
-``run(args) -> dict``; this module only dispatches and prints.
+Each sub-command lives in a module (``megapose_core/benchmarks/<name>.py``) as ``add_arguments(parser)``
+and ``run(args) -> dict``; this module only dispatches and prints. The installed ``megapose-bench`` is
+``megapose_ros.bench``, which adds the benchmark of the running node (``node``) to these.
 """
 from __future__ import annotations
 
@@ -16,17 +17,17 @@ BENCHMARKS = {
     "render": "megapose_core.benchmarks.render",
     "eval_score": "megapose_core.benchmarks.eval_score",
     "pipeline": "megapose_core.benchmarks.pipeline",
-    "node": "megapose_core.benchmarks.node",
     "train": "megapose_core.benchmarks.train",
 }
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, benchmarks: dict[str, str] = BENCHMARKS) -> int:
+    """Parse ``argv``, run the benchmark it names (a key of ``benchmarks``: name -> module), print its JSON."""
     prefer_short_openmp_spin()  # before torch loads (see megapose_core.openmp_env); the node sets its own
     parser = argparse.ArgumentParser(prog="megapose-bench", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="benchmark", required=True)
     modules = {}
-    for name, module_name in BENCHMARKS.items():
+    for name, module_name in benchmarks.items():
         module = importlib.import_module(module_name)
         modules[name] = module
         p = sub.add_parser(name, help=(module.__doc__ or name).strip().splitlines()[0])

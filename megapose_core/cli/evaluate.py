@@ -211,7 +211,8 @@ def cmd_run(args) -> int:
 
     from megapose_core.evaluation import BopDataError, BopDataset, EvalConfig, evaluate_bop19
     from megapose_core.evaluation.bop_io import Bop19Results, write_bop19_csv
-    from megapose_core.inference.estimator import Detection, PoseEstimator
+    from megapose_core.estimation.results import Detection
+    from megapose_core.estimators import create_estimator
     from megapose_core.visualization import pose_overlay_panel
 
     dataset = BopDataset(args.bop_dir, split=args.split, targets_filename=args.targets)
@@ -243,10 +244,10 @@ def cmd_run(args) -> int:
     settings = {k: v for k, v in dict(so3_grid_size=args.so3_grid_size, n_refiner_iterations=args.n_refiner_iterations,
                                       n_pose_hypotheses=args.n_pose_hypotheses).items() if v is not None}
     meshes = args.meshes or (dataset.root / "models")
-    estimator = PoseEstimator.create(meshes, mesh_units="mm", model=args.model, models_dir=args.models_dir,
-                                     device=args.device, use_depth=args.depth, dtype=args.dtype,
-                                     num_threads=args.threads, coarse_run_dir=args.coarse_run_dir,
-                                     refiner_run_dir=args.refiner_run_dir, **settings)
+    estimator = create_estimator(meshes, mesh_units="mm", model=args.model, models_dir=args.models_dir,
+                                 device=args.device, use_depth=args.depth, dtype=args.dtype,
+                                 num_threads=args.threads, coarse_run_dir=args.coarse_run_dir,
+                                 refiner_run_dir=args.refiner_run_dir, **settings)
     out = args.out
     (out / "overlays").mkdir(parents=True, exist_ok=True)
     rows, skipped, times = [], [], []
@@ -318,7 +319,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from megapose_core.evaluation import BopDataError
-    from megapose_core.inference.geometric import DepthRequired
+    from megapose_core.estimation.errors import DepthRequired
     from megapose_core.models.embedded import EmbeddedModelMissing
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -23,7 +23,7 @@ from ..openmp_env import prefer_short_openmp_spin
 
 def read_example(example_dir: Path, use_depth: bool):
     """(rgb [H, W, 3] uint8, depth [H, W] metres or None, K [3, 3], detections list)."""
-    from ..inference.estimator import Detection
+    from ..estimation.results import Detection
     rgb_path = example_dir / "image_rgb.png"
     if not rgb_path.is_file():
         raise ValueError(f"{rgb_path} not found: EXAMPLE_DIR must hold image_rgb.png (official example layout)")
@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=None)
     args = parser.parse_args(argv)
 
-    from ..inference.estimator import PoseEstimator
+    from ..estimators import create_estimator
     from ..visualization import contour_overlay, mesh_overlay, pose_overlay_panel, render_full
 
     example_dir = args.example_dir
@@ -91,15 +91,15 @@ def main(argv: list[str] | None = None) -> int:
     if bool(args.coarse_run_dir) != bool(args.refiner_run_dir):
         print("megapose-infer: give both --coarse-run-dir and --refiner-run-dir", file=sys.stderr)
         return 2
-    # Run folders, when given, replace --model (PoseEstimator.create).
-    from ..inference.geometric import DepthRequired
+    # Run folders, when given, replace --model (create_estimator).
+    from ..estimation.errors import DepthRequired
     from ..models.embedded import EmbeddedModelMissing
     try:
-        estimator = PoseEstimator.create(example_dir / "meshes", mesh_units=args.mesh_units, model=args.model,
-                                         models_dir=args.models_dir, device=args.device, use_depth=args.depth,
-                                         dtype=args.dtype, num_threads=args.threads,
-                                         coarse_run_dir=args.coarse_run_dir, refiner_run_dir=args.refiner_run_dir,
-                                         **settings)
+        estimator = create_estimator(example_dir / "meshes", mesh_units=args.mesh_units, model=args.model,
+                                     models_dir=args.models_dir, device=args.device, use_depth=args.depth,
+                                     dtype=args.dtype, num_threads=args.threads,
+                                     coarse_run_dir=args.coarse_run_dir, refiner_run_dir=args.refiner_run_dir,
+                                     **settings)
     except (DepthRequired, EmbeddedModelMissing) as exc:
         print(f"megapose-infer: {exc}", file=sys.stderr)
         return 2

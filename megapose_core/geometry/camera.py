@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import torch
 
-Z_MIN = 0.1  # metres; official project_points_robust clamps the depth to this before dividing
+from .pixels import Z_MIN
 
 
 def check_K(K: torch.Tensor, name: str = "K") -> None:

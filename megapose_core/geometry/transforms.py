@@ -1,6 +1,7 @@
-"""Rigid transforms as [..., 4, 4] matrices and the MegaPose pose update."""
+"""Rigid transforms as [..., 4, 4] matrices (torch; :func:`twist_to_T` numpy) and the MegaPose pose update."""
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from .rotations import ortho6d_to_rotmat
@@ -86,3 +87,22 @@ def apply_refiner_output(TCO: torch.Tensor, K_crop: torch.Tensor, net_out: torch
     """
     assert net_out.shape[-1] == 9, f"refiner output must be [B, 9], got {tuple(net_out.shape)}"
     return pose_update_with_reference_point(TCO, K_crop, net_out[:, 6:9], ortho6d_to_rotmat(net_out[:, 0:6]), tCR)
+
+
+def twist_to_T(x: np.ndarray) -> np.ndarray:
+    """[B, 4, 4] float64 rigid motions (numpy) of twists x [B, 6] (wx, wy, wz, tx, ty, tz): the rotation by
+    the rotation vector w (Rodrigues), then the translation t (not the SE(3) exponential: for the small
+    Gauss-Newton steps of an ICP the two agree)."""
+    x = np.asarray(x, dtype=np.float64)
+    w = x[:, :3]
+    theta = np.sqrt((w * w).sum(1))
+    k = w / np.maximum(theta, 1e-12)[:, None]                                   # unit axis (0 for no turn)
+    s, c = np.sin(theta)[:, None, None], (1 - np.cos(theta))[:, None, None]
+    Kx = np.zeros((len(x), 3, 3))
+    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    Kx -= Kx.transpose(0, 2, 1)
+    T = np.zeros((len(x), 4, 4))
+    T[:, :3, :3] = np.eye(3) + s * Kx + c * (Kx @ Kx)
+    T[:, :3, 3] = x[:, 3:]
+    T[:, 3, 3] = 1
+    return T

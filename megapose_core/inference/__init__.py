@@ -1,1 +1,5 @@
-"""The MegaPose inference pipeline: network inputs, coarse scoring, refinement, tracking."""
+"""The MegaPose network pipeline: network inputs, coarse scoring, refinement, tracking, the official ICP
+refiner of the ``-icp`` models."""
+from .estimator import InferenceSettings, NetworkPoseEstimator, parse_random_model
+
+__all__ = ["InferenceSettings", "NetworkPoseEstimator", "parse_random_model"]

@@ -1,9 +1,7 @@
-"""``PoseEstimator``: MegaPose inference for one image — coarse → top-K → refine → rescore → optional ICP —
-and the tracking step (refine from the previous pose + the coarse score as a confidence).
-
-Inputs are plain arrays (RGB uint8 [H, W, 3], optional depth [H, W] metres, K [3, 3], detections as
-(label, box, score)); every detection gets a :class:`PoseEstimate`, with ``error`` set (and no pose)
-when it had to be skipped, so that one bad detection never costs the others.
+"""``NetworkPoseEstimator``: MegaPose inference with the networks for one image — coarse → top-K → refine →
+rescore → optional ICP — and the tracking step (refine from the previous pose + the coarse score as a
+confidence). It implements :class:`~megapose_core.estimation.interface.PoseEstimator` (inputs, results and
+errors as described there).
 """
 from __future__ import annotations
 
@@ -16,11 +14,13 @@ from typing import Iterable, Sequence
 import numpy as np
 import torch
 
+from ..estimation.interface import PoseEstimator
+from ..estimation.results import Detection, PoseEstimate, check_previous_poses
 from ..geometry.camera import check_K
-from ..hypotheses import DEFAULT_SO3_GRID_SIZE, load_so3_grid
+from ..geometry.depth import valid_depth
+from ..hypotheses import DEFAULT_SO3_GRID_SIZE
 from ..meshes import MeshDatabase
 from .icp import refine_poses_icp
-from .results import Detection, PoseEstimate, check_detection, check_previous_poses  # noqa: F401 (re-exported)
 from .stages import (Observation, coarse_hypotheses, layout_of, refine_and_score_input, refine_poses, score_poses,
                      shares_view0_input)
 
@@ -51,7 +51,7 @@ class InferenceSettings:
     track_rescore: bool = False
 
 
-class PoseEstimator:
+class NetworkPoseEstimator(PoseEstimator):
     """MegaPose for a set of meshes, a coarse and a refiner network.
 
     Args:
@@ -70,7 +70,7 @@ class PoseEstimator:
             raise ValueError(f"coarse_model must be a 1-view coarse network, got a {coarse_model.kind} network")
         if refiner_model.kind not in ("refiner", "coarse+refiner"):
             raise ValueError(f"refiner_model must be a refiner network, got a {refiner_model.kind} network")
-        self.mesh_db = mesh_db
+        super().__init__(mesh_db, model_name, renderer)
         self.device = torch.device(device)
         self.coarse_model = coarse_model.to(self.device).eval()
         self.refiner_model = refiner_model.to(self.device).eval()
@@ -78,12 +78,7 @@ class PoseEstimator:
         self.refiner_layout = layout_of(self.refiner_model)
         self.scorer_reads_refiner_input = shares_view0_input(layout_of(self.coarse_model), self.refiner_layout)
         self.settings = settings or InferenceSettings()
-        self.model_name = model_name
-        if renderer is None:
-            from ..rendering import Renderer
-            renderer = Renderer(mesh_db)
-        self.renderer = renderer
-        self._grids: dict[int, torch.Tensor] = {}
+        self.renderer   # every network input holds renders: the renderer is made now, not at the first frame
 
     # -- construction ------------------------------------------------------------------------------
     @classmethod
@@ -91,40 +86,28 @@ class PoseEstimator:
                models_dir: str | Path | None = None, device: str = "cpu", use_depth: bool = False,
                labels: Sequence[str] | None = None, dtype: str = "auto", num_threads: int | None = None,
                compile: bool = False, coarse_run_dir: str | Path | None = None,
-               refiner_run_dir: str | Path | None = None, **settings) -> "PoseEstimator":
-        """Estimator from a meshes folder and a model name.
+               refiner_run_dir: str | Path | None = None, **settings) -> "NetworkPoseEstimator":
+        """Estimator from a meshes folder and a network model (what
+        :func:`megapose_core.estimators.create_estimator` calls for every model but ``geometric``).
 
         Args:
             meshes_dir: folder of meshes (``<label>.ply`` or ``<label>/<mesh>``).
-            model: "default" (the embedded model; with ``use_depth`` and no embedded model installed, the
-                geometric model), "geometric" (training-free RGB-D: returns a
-                :class:`~megapose_core.inference.geometric.GeometricPoseEstimator`, needs ``use_depth``), "random" (smoke mode: random weights, ResNet-34 as the
+            model: "default" (the embedded model), "random" (smoke mode: random weights, ResNet-34 as the
                 official networks), "random:<backbone_str>[@<H>x<W>]" (random weights of another backbone and
-                crop size, e.g. ``random:resnet18_width=0.25@120x160``, the embedded model's, to time it), or an official
-                name (``megapose-1.0-RGB``, ``-RGBD``, ``-RGB-multi-hypothesis``, ``-RGB-multi-hypothesis-icp``)
-                resolved in ``models_dir``.
-            use_depth: depth images will be given: ICP on depth when the model asks for it (named ``-icp``);
-                required by "geometric".
+                crop size, e.g. ``random:resnet18_width=0.25@120x160``, the embedded model's, to time it), or an
+                official name (``megapose-1.0-RGB``, ``-RGBD``, ``-RGB-multi-hypothesis``,
+                ``-RGB-multi-hypothesis-icp``) resolved in ``models_dir``.
+            use_depth: depth images will be given: ICP on depth when the model asks for it (named ``-icp``).
             dtype: "fp32", "bf16" (autocast) or "auto" (bf16 on CPUs with native bf16, fp32 elsewhere).
             num_threads: torch intra-op threads (default: all cores).
             coarse_run_dir, refiner_run_dir: training run folders (official format, e.g. written by
                 ``megapose-train``); when both are given they are used instead of ``model``.
             compile: wrap the backbones in ``torch.compile`` (faster steady state; the first calls of
                 each batch size compile, which takes a minute on CPU).
-            settings: overrides of :class:`InferenceSettings` fields.
+            settings: overrides of :class:`InferenceSettings` fields (others are ignored).
         """
         from ..models import load_named_model, random_pose_model
-        from ..models.embedded import GEOMETRIC_NAME, resolve_default_model
-        from .runtime import configure_runtime, resolve_dtype
-        if not (coarse_run_dir or refiner_run_dir):
-            model, _ = resolve_default_model(model, use_depth)
-        if model == GEOMETRIC_NAME and not (coarse_run_dir or refiner_run_dir):
-            from .geometric import DepthRequired, GeometricPoseEstimator
-            if not use_depth:
-                raise DepthRequired("model 'geometric' scores poses against the depth image: it needs depth "
-                                    "(use_depth=True; the node: use_depth:=true; the CLIs: --depth)")
-            return GeometricPoseEstimator.create(meshes_dir, mesh_units=mesh_units, labels=labels,
-                                                 num_threads=num_threads, **settings)
+        from ..runtime import configure_runtime, resolve_dtype
         configure_runtime(num_threads)
         mesh_db = MeshDatabase.from_folder(meshes_dir, units=mesh_units, labels=labels)
         base = InferenceSettings()
@@ -148,7 +131,8 @@ class PoseEstimator:
             base = InferenceSettings(n_pose_hypotheses=spec.n_pose_hypotheses,
                                      n_refiner_iterations=spec.n_refiner_iterations,
                                      run_icp=bool(spec.run_depth_refiner and use_depth))
-        merged = dataclasses.replace(base, **settings)
+        fields = {f.name for f in dataclasses.fields(InferenceSettings)}
+        merged = dataclasses.replace(base, **{k: v for k, v in settings.items() if k in fields and v is not None})
         autocast = resolve_dtype(dtype, device)
         for net in (coarse, refiner):
             # On CPU the weights are cast once (no per-layer casts) and the forward is a frozen trace;
@@ -158,24 +142,19 @@ class PoseEstimator:
                                     cast_weights=autocast is not None and on_cpu, freeze=on_cpu and not compile)
             if compile:
                 net.backbone = torch.compile(net.backbone, dynamic=False)
-        return cls(mesh_db, coarse, refiner, merged, device=device, model_name=model)
+        estimator = cls(mesh_db, coarse, refiner, merged, device=device, model_name=model)
+        estimator.autocast_dtype = autocast
+        return estimator
 
     # -- facts -------------------------------------------------------------------------------------
-    @property
-    def labels(self) -> list[str]:
-        return self.mesh_db.labels
-
     @property
     def requires_depth(self) -> bool:
         return self.refiner_layout.input_depth
 
-    def mesh_extents(self, label: str) -> np.ndarray:
-        """[3] axis-aligned size of the mesh in metres."""
-        return self.mesh_db[label].extents
-
-    def mesh_aabb(self, label: str) -> np.ndarray:
-        """[2, 3] min and max corners of the mesh's axis-aligned bounding box in the object frame (metres)."""
-        return self.mesh_db[label].aabb
+    def describe(self) -> dict:
+        dtype = getattr(self, "autocast_dtype", None)
+        return {"model": self.model_name, "backbone": self.refiner_model.backbone_str,
+                "dtype": "bf16" if dtype is torch.bfloat16 else "fp32"}
 
     # -- inputs ------------------------------------------------------------------------------------
     def _observation(self, rgb: np.ndarray, K: np.ndarray, depth: np.ndarray | None) -> Observation:
@@ -189,8 +168,7 @@ class PoseEstimator:
             depth = np.asarray(depth, dtype=np.float32)
             if depth.shape != rgb.shape[:2]:
                 raise ValueError(f"depth must be [H, W] = {rgb.shape[:2]} like the image, got {depth.shape}")
-            # Missing or invalid depth (NaN, inf, negative) is 0, the official "no measurement".
-            depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
+            depth = valid_depth(depth)    # missing or invalid values are 0, the official "no measurement"
             image = torch.cat((image, torch.from_numpy(depth)[None]), 0)
         elif self.requires_depth:
             raise ValueError(f"model {self.model_name!r} needs a depth image (RGB-D refiner)")
@@ -217,15 +195,7 @@ class PoseEstimator:
         top_k = s.n_pose_hypotheses if n_pose_hypotheses is None else int(n_pose_hypotheses)
         t0 = time.perf_counter()
         obs = self._observation(rgb, K, depth)
-        dets = [d if isinstance(d, Detection) else Detection(*d) for d in detections]
-        results = [PoseEstimate(label=d.label, TCO=None, box=tuple(float(v) for v in d.box)) for d in dets]
-        keep = []
-        for i, d in enumerate(dets):
-            problem = check_detection(d, obs.hw, self.mesh_db)
-            if problem:
-                results[i].error = problem
-            else:
-                keep.append(i)
+        dets, results, keep = self.accepted_detections(detections, obs.hw)
         if not keep:
             return results
         labels = [dets[i].label for i in keep]
@@ -235,7 +205,7 @@ class PoseEstimator:
 
         # Coarse: every grid rotation of every detection, scored by the coarse network.
         t = time.perf_counter()
-        grid = self._grid(s.so3_grid_size)
+        grid = self.so3_grid(s.so3_grid_size)
         M = grid.shape[0]
         TCO_init = coarse_hypotheses(obs, image_ids, boxes, labels, grid, self.mesh_db)      # [D, M, 4, 4]
         flat_labels = [l for l in labels for _ in range(M)]
@@ -333,7 +303,7 @@ class PoseEstimator:
                                                      self.settings.refiner_chunk)
             refined = history[-1]
             t_ref, t_score = time.perf_counter() - t, 0.0
-        boxes = self.project_boxes(labels, refined, obs.K[0])
+        boxes = self.project_boxes(labels, refined.double().numpy(), obs.K[0].double().numpy())
         total = time.perf_counter() - t0
         for j, i in enumerate(keep):
             r = results[i]
@@ -344,23 +314,12 @@ class PoseEstimator:
         return results
 
     # -- helpers ------------------------------------------------------------------------------------
-    def project_boxes(self, labels: Sequence[str], TCO: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
-        """[B, 4] boxes of the projected 2000 mesh points at poses TCO [B, 4, 4] with K [3, 3]."""
-        from ..geometry.camera import boxes_from_uv, project_points
-        points = self.mesh_db.sample_points(list(labels), 2000)
-        return boxes_from_uv(project_points(points, K[None].expand(len(labels), 3, 3), TCO.float()))
-
     def _progress(self, total: int, desc: str):
         import contextlib
         if not self.settings.progress:
             return contextlib.nullcontext(None)
         from tqdm import tqdm
         return tqdm(total=total, desc=desc, unit="hyp" if "hypotheses" in desc else "it", leave=False)
-
-    def _grid(self, n: int) -> torch.Tensor:
-        if n not in self._grids:
-            self._grids[n] = load_so3_grid(n)
-        return self._grids[n]
 
 
 def _sigmoid(x: float) -> float:

@@ -18,6 +18,8 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+from ..geometry.transforms import twist_to_T
+
 MIN_POINTS = 1000
 MAX_DEPTH_DIFF = 0.1       # m, mask rule
 DEPTH_RANGE = (0.2, 5.0)   # m, target points
@@ -74,13 +76,7 @@ def _point_to_plane_step(src: np.ndarray, dst: np.ndarray, normals: np.ndarray) 
     A = np.concatenate((np.cross(src, normals), normals), axis=1)          # [N, 6]
     b = ((dst - src) * normals).sum(-1)
     x, *_ = np.linalg.lstsq(A, b, rcond=None)
-    wx, wy, wz, tx, ty, tz = x
-    theta = np.linalg.norm([wx, wy, wz])
-    from scipy.spatial.transform import Rotation
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec([wx, wy, wz]).as_matrix() if theta > 0 else np.eye(3)
-    T[:3, 3] = [tx, ty, tz]
-    return T
+    return twist_to_T(x[None])[0]
 
 
 def register(src: np.ndarray, dst: np.ndarray, dst_normals: np.ndarray) -> tuple[np.ndarray, float]:

@@ -14,7 +14,6 @@ EMBEDDED_NAME = "default"
 # (a quarter of the official 240 x 320 pixels), small enough to train and run on a CPU.
 EMBEDDED_BACKBONE = "resnet18_width=0.25"
 EMBEDDED_RENDER_SIZE = (120, 160)
-GEOMETRIC_NAME = "geometric"   # the training-free RGB-D model (megapose_core.inference.geometric)
 
 
 class EmbeddedModelMissing(FileNotFoundError):
@@ -30,16 +29,6 @@ def embedded_run_dirs() -> tuple[Path, Path]:
 def embedded_model_installed() -> bool:
     """True when both run folders of the embedded default model are in this installation."""
     return all((d / "checkpoint.pth.tar").is_file() for d in embedded_run_dirs())
-
-
-def resolve_default_model(model: str, use_depth: bool) -> tuple[str, str | None]:
-    """(model to run, notice or None): ``"default"`` with depth and no embedded model installed runs the
-    training-free ``"geometric"`` model; every other case is returned as it is (``"default"`` without
-    depth then fails to load with :class:`EmbeddedModelMissing`)."""
-    if model != EMBEDDED_NAME or not use_depth or embedded_model_installed():
-        return model, None
-    return GEOMETRIC_NAME, ("no trained default model is installed: model 'default' with depth runs the "
-                            "training-free RGB-D model 'geometric' (depth-based scoring + ICP)")
 
 
 def load_default_model(device: str | torch.device = "cpu"):

@@ -165,7 +165,7 @@ class Precision:
         if amp not in ("auto", "bf16", "fp16", "off"):
             raise ValueError(f"amp must be auto, bf16, fp16 or off, got {amp!r}")
         if amp == "auto":
-            from ..inference.runtime import cpu_has_fast_bf16
+            from ..runtime import cpu_has_fast_bf16
             amp = "fp16" if device.type == "cuda" else ("bf16" if cpu_has_fast_bf16() else "off")
         if amp == "fp16" and device.type != "cuda":
             raise ValueError("fp16 autocast is for CUDA; use bf16 on CPU")

@@ -13,11 +13,37 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import torch
 
-from .depth_agreement import box_iou, depth_agreement, masked_boxes
-from .sparse_icp import observed_depth_at
+from ..geometry.boxes import box_iou, masked_boxes
+from ..geometry.depth import depth_under_points
+from .depth_agreement import depth_agreement
 from .sparse_viewpoints import ViewPoints
+
+
+@dataclasses.dataclass
+class ObservedDepth:
+    """The depth image under camera-frame points [B, N, 3]: ``depth`` [B, N] metres (0 where the point is
+    behind the camera, outside the image or unmeasured), pixel centres ``u``, ``v`` [B, N] (long, clipped
+    to the image), ``inside`` [B, N] bool (in front of the camera and inside the image)."""
+
+    depth: torch.Tensor
+    u: torch.Tensor
+    v: torch.Tensor
+    inside: torch.Tensor
+
+
+def observed_depth_at(points: torch.Tensor, depth: torch.Tensor, K: torch.Tensor) -> ObservedDepth:
+    """Observed depth under each point (nearest pixel, :func:`~megapose_core.geometry.depth.depth_under_points`).
+
+    Args:
+        points: [B, N, 3] camera frame, metres. depth: [H, W] metres (0, NaN, inf, negative = missing).
+        K: [3, 3] intrinsics of ``depth``.
+    """
+    o, u, v, inside = depth_under_points(points.numpy(), depth.numpy(), K.double().numpy())
+    o = o.astype(np.float32 if points.dtype == torch.float32 else np.float64)
+    return ObservedDepth(torch.from_numpy(o), torch.from_numpy(u), torch.from_numpy(v), torch.from_numpy(inside))
 
 
 @dataclasses.dataclass
@@ -62,7 +88,9 @@ def visible_boxes(obs: ObservedViewPoints, tau: torch.Tensor | float) -> torch.T
     z = torch.cat((obs.z, obs.contour_z), 1)
     o = torch.cat((obs.observed, obs.contour_observed), 1)
     seen = (z > 0) & ((o == 0) | (o > z - tau))
-    return masked_boxes(seen, torch.cat((obs.u, obs.contour_u), 1), torch.cat((obs.v, obs.contour_v), 1))
+    u = torch.cat((obs.u, obs.contour_u), 1).numpy()
+    v = torch.cat((obs.v, obs.contour_v), 1).numpy()
+    return torch.from_numpy(masked_boxes(seen.numpy(), u, v))
 
 
 def coarse_scores(obs: ObservedViewPoints, tau: torch.Tensor | float, boxes: torch.Tensor) -> torch.Tensor:
@@ -70,4 +98,5 @@ def coarse_scores(obs: ObservedViewPoints, tau: torch.Tensor | float, boxes: tor
     or [B]) × IoU of the visible points' box with ``boxes`` ([B, 4] or [4], the detection box clipped to
     the image)."""
     agreement = depth_agreement(obs.z, obs.observed, tau)
-    return agreement.score * box_iou(visible_boxes(obs, tau), boxes)
+    iou = box_iou(visible_boxes(obs, tau).numpy(), torch.as_tensor(boxes).double().numpy())
+    return agreement.score * torch.from_numpy(iou).to(agreement.score.dtype)

@@ -58,11 +58,11 @@ def build_parser() -> argparse.ArgumentParser:
 def resolve_model(model: str) -> tuple[str, str | None]:
     """(model to run, notice or None): 'default' becomes 'geometric' (the bundled example has depth) while
     no trained default model is installed."""
-    from megapose_core.models.embedded import resolve_default_model
-    resolved, note = resolve_default_model(model, use_depth=True)
-    if note is None:
+    from megapose_core.estimators import resolve_model as resolve
+    choice = resolve(model, use_depth=True)
+    if not choice.note:
         return model, None
-    return resolved, f"NOTICE: {note}; it uses the example's depth images."
+    return choice.name, f"NOTICE: {choice.note}; it uses the example's depth images."
 
 
 def pose_errors(TCO: np.ndarray, TCO_gt: np.ndarray) -> tuple[float, float]:

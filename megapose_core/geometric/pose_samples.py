@@ -4,10 +4,12 @@ nearest viewpoint of the mesh's sparse viewpoint model (:func:`samples_from_view
 and the tracking step use). The tests build the same samples from renders (``test/render_samples.py``)."""
 from __future__ import annotations
 
+import numpy as np
 import torch
 
+from ..geometry.pixels import camera_to_pixels
 from .sparse_viewpoints import ViewPoints
-from .verification import PoseSamples, project
+from .verification import PoseSamples
 
 
 def samples_from_view_points(vp: ViewPoints, K: torch.Tensor, has_color: torch.Tensor) -> PoseSamples:
@@ -23,10 +25,10 @@ def samples_from_view_points(vp: ViewPoints, K: torch.Tensor, has_color: torch.T
     at each outline point (a 1 mm step, projected with K).
     """
     c = vp.contour_points.double()
-    Kd = K.double()
-    u0, v0 = project(c, Kd)
-    u1, v1 = project(c + 1e-3 * vp.contour_directions.double(), Kd)
-    dirs = torch.stack((u1 - u0, v1 - v0), -1)
+    Kd = K.double().numpy()
+    u0, v0 = camera_to_pixels(c.numpy(), Kd)
+    u1, v1 = camera_to_pixels((c + 1e-3 * vp.contour_directions.double()).numpy(), Kd)
+    dirs = torch.from_numpy(np.stack((u1 - u0, v1 - v0), -1))
     norm = dirs.norm(dim=-1, keepdim=True)
     contour_valid = vp.contour_valid & (norm[..., 0] > 1e-6) & (c[..., 2] > 0)
     return PoseSamples(points=vp.points.double(), valid=vp.valid & (vp.points[..., 2] > 0),

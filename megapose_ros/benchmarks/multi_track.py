@@ -1,6 +1,6 @@
 """Node benchmark, multi-object tracking run: the node (mode track) follows the objects of LM-O image 3 of
 scene 2 that are at least 30 % visible (7) through a moving-camera sequence made from that real RGB-D frame
-(:mod:`.moving_camera`), sent at ``--rate-hz`` for ``--multi-track-s`` seconds. The GT boxes come with the
+(:mod:`megapose_core.benchmarks.moving_camera`), sent at ``--rate-hz`` for ``--multi-track-s`` seconds. The GT boxes come with the
 first frame only; the node estimates every object on it (``max_new_objects_per_frame`` 0) and tracks them
 all from the second frame on.
 
@@ -48,12 +48,11 @@ def multi_track_phase(args, model: str, use_depth: bool, local: bool) -> dict:
     if not use_depth:
         return {"multi_track_skipped": "needs a depth model (--model geometric): the sequence's motion is "
                                        "made from the depth"}
-    from megapose_ros.client import PoseNodeClient, PoseNodeProcess, frame_messages, ros_process_env
-
-    from ..evaluation.symmetries import symmetry_transformations
-    from .moving_camera import moving_camera_sequence
-    from .node import _lmo_frame, _restamp, lmo_image3_poses
-    scene = _lmo_frame(args.data)
+    from megapose_core.benchmarks.lmo_scene import lmo_frame, lmo_image3_poses
+    from megapose_core.benchmarks.moving_camera import moving_camera_sequence
+    from megapose_core.evaluation.symmetries import symmetry_transformations
+    from megapose_ros.client import PoseNodeClient, PoseNodeProcess, frame_messages, restamp, ros_process_env
+    scene = lmo_frame(args.data)
     if scene is None:
         return {"multi_track_skipped": "no LM-O data (--data, $MEGAPOSE_SHARED_DIR or ../shared)"}
     meshes_dir, rgb, depth, K, boxes = scene
@@ -98,7 +97,7 @@ def multi_track_phase(args, model: str, use_depth: bool, local: bool) -> dict:
             # Frame 0 carries the boxes: resend it (best effort may lose it) until the node has them.
             for _ in range(20):
                 stamp = time.time_ns()
-                _restamp(messages[0], stamp)
+                restamp(messages[0], stamp)
                 client.publish(messages[0])
                 sent[stamp] = 0
                 if client.wait_diagnostics(lambda v: int(v.get("messages_received_detections", "0")) >= 1, 1.0):
@@ -112,7 +111,7 @@ def multi_track_phase(args, model: str, use_depth: bool, local: bool) -> dict:
                 i = k % n_seq
                 stamp = time.time_ns()
                 msgs = {key: m for key, m in messages[i].items() if key != "detections"}
-                _restamp(msgs, stamp)
+                restamp(msgs, stamp)
                 client.publish(msgs)
                 sent[stamp] = i
                 k += 1

@@ -14,20 +14,19 @@ image 3 of scene 2, the GT boxes of the objects at least 30 % visible, sent at `
 estimates new objects a few per frame (``max_new_objects_per_frame``) while tracking the found ones.
 ``--skip-first-pose`` leaves it out.
 
-Then, with a depth model and the LM-O data, a multi-object tracking run (:mod:`.node_multi_track`: the 7
+Then, with a depth model and the LM-O data, a multi-object tracking run (:mod:`.multi_track`: the 7
 objects of that frame through a moving-camera sequence; ``--multi-track-s 0`` leaves it out).
 """
 from __future__ import annotations
 
-import json
-import os
 import random
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
+
+from megapose_core.benchmarks.lmo_scene import lmo_frame
 
 NS = 1_000_000_000
 
@@ -73,17 +72,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--skip-first-pose", action="store_true",
                         help="skip the first-pose phase (LM-O image 3, several objects: first_pose_s, "
                              "all_objects_s)")
-    from .node_multi_track import add_multi_track_arguments
+    from .multi_track import add_multi_track_arguments
     add_multi_track_arguments(parser)
-
-
-def _restamp(msgs: dict, stamp_ns: int) -> None:
-    sec, nanosec = divmod(int(stamp_ns), NS)
-    headers = [m.header for m in msgs.values()]
-    if "detections" in msgs:
-        headers += [d.header for d in msgs["detections"].detections]
-    for h in headers:
-        h.stamp.sec, h.stamp.nanosec = sec, nanosec
 
 
 def _memory_sample(node, client) -> dict:
@@ -101,54 +91,8 @@ def _memory_sample(node, client) -> dict:
 def _resolve_model(model: str) -> str:
     if model != "auto":
         return model
-    from ..models.embedded import embedded_run_dirs
+    from megapose_core.models.embedded import embedded_run_dirs
     return "default" if all((d / "checkpoint.pth.tar").is_file() for d in embedded_run_dirs()) else "random"
-
-
-def shared_dir_candidates(data: str | None) -> list:
-    """Where a shared/ data folder may be: ``--data``, ``$MEGAPOSE_SHARED_DIR``, ``shared`` beside the source
-    checkout, and ``../shared`` of the working directory (the installed copy of this module is not in the
-    checkout)."""
-    return [data, os.environ.get("MEGAPOSE_SHARED_DIR"), Path(__file__).resolve().parents[2].parent / "shared",
-            Path.cwd().parent / "shared"]
-
-
-def lmo_image3_poses(meshes_dir: Path, labels) -> dict:
-    """label -> GT pose TCO [4, 4] (metres) in LM-O image 3 of scene 2 of the objects ``labels``, read from
-    the scene_gt.json beside ``meshes_dir`` (the folder :func:`_lmo_frame` returns)."""
-    poses = {}
-    for g in json.loads((Path(meshes_dir).parent / "test/000002/scene_gt.json").read_text())["3"]:
-        label = f"obj_{g['obj_id']:06d}"
-        if label in labels:
-            T = np.eye(4)
-            T[:3, :3] = np.asarray(g["cam_R_m2c"]).reshape(3, 3)
-            T[:3, 3] = np.asarray(g["cam_t_m2c"]) / 1000
-            poses[label] = T
-    return poses
-
-
-def _lmo_frame(data: str | None):
-    """(meshes_dir, rgb, depth metres, K, [(label, box)] of the objects at least 30 % visible) of LM-O image 3
-    of scene 2, or None without the data."""
-    import cv2
-    candidates = shared_dir_candidates(data)
-    for c in candidates:
-        scene = Path(c) / "data/lmo/test/000002" if c else None
-        if scene is None or not (scene / "rgb/000003.png").is_file():
-            continue
-        cam = json.loads((scene / "scene_camera.json").read_text())["3"]
-        gts = json.loads((scene / "scene_gt.json").read_text())["3"]
-        infos = json.loads((scene / "scene_gt_info.json").read_text())["3"]
-        rgb = cv2.imread(str(scene / "rgb/000003.png"))[:, :, ::-1].copy()
-        depth = (cv2.imread(str(scene / "depth/000003.png"), cv2.IMREAD_UNCHANGED).astype(np.float32)
-                 * float(cam.get("depth_scale", 1.0)) / 1000)
-        boxes = []
-        for g, info in zip(gts, infos):
-            x, y, w, h = info["bbox_visib"]
-            if info["visib_fract"] >= 0.3 and w > 0 and h > 0:
-                boxes.append((f"obj_{g['obj_id']:06d}", (float(x), float(y), float(x + w), float(y + h))))
-        return Path(c) / "data/lmo/models", rgb, depth, np.asarray(cam["cam_K"], dtype=np.float64).reshape(3, 3), boxes
-    return None
 
 
 def first_pose_phase(args, model: str, use_depth: bool, local: bool) -> dict:
@@ -156,8 +100,8 @@ def first_pose_phase(args, model: str, use_depth: bool, local: bool) -> dict:
     object (the node estimating new objects a few per frame while tracking the found ones), the frame sent
     again at ``--rate-hz`` with its boxes. Without the LM-O data both are None and ``first_pose_skipped``
     says why (also on stderr)."""
-    from megapose_ros.client import PoseNodeClient, PoseNodeProcess, frame_messages, ros_process_env
-    scene = _lmo_frame(args.data)
+    from megapose_ros.client import PoseNodeClient, PoseNodeProcess, frame_messages, restamp, ros_process_env
+    scene = lmo_frame(args.data)
     if scene is None:
         reason = ("no LM-O data (data/lmo/test/000002/rgb/000003.png) under --data, $MEGAPOSE_SHARED_DIR or "
                   "../shared: first_pose_s and all_objects_s not measured")
@@ -186,7 +130,7 @@ def first_pose_phase(args, model: str, use_depth: bool, local: bool) -> dict:
             first = every = None
             k = 0
             while time.monotonic() - t0 < args.first_pose_timeout_s and every is None:
-                _restamp(msgs, time.time_ns())
+                restamp(msgs, time.time_ns())
                 client.publish(msgs)
                 k += 1
                 time.sleep(max(0.0, t0 + k / args.rate_hz - time.monotonic()))
@@ -205,9 +149,9 @@ def first_pose_phase(args, model: str, use_depth: bool, local: bool) -> dict:
 
 
 def run(args) -> dict:
-    from megapose_ros.client import PoseNodeClient, PoseNodeProcess, frame_messages, ros_process_env
+    from megapose_ros.client import PoseNodeClient, PoseNodeProcess, frame_messages, restamp, ros_process_env
 
-    from ..examples import bundled_example
+    from megapose_core.examples import bundled_example
 
     ex = bundled_example()
     label = ex.label
@@ -261,7 +205,7 @@ def run(args) -> dict:
             # Frame 0 carries the box: resend it (best effort may lose it) until the node has seen detections.
             for _ in range(20):
                 stamp = time.time_ns()
-                _restamp(base[order[0]], stamp)
+                restamp(base[order[0]], stamp)
                 client.publish(base[order[0]])
                 seen = client.wait_diagnostics(
                     lambda v: int(v.get("messages_received_detections", "0")) >= 1 and
@@ -282,7 +226,7 @@ def run(args) -> dict:
                 if not (args.detections_every > 0 and k % args.detections_every == 0):
                     msgs.pop("detections")
                 stamp = time.time_ns()
-                _restamp(msgs, stamp)
+                restamp(msgs, stamp)
                 client.publish(msgs)
                 sent.append(stamp)
                 k += 1
@@ -361,6 +305,6 @@ def run(args) -> dict:
         result.update(first_pose_phase(args, model, use_depth, local))
     else:
         result.update(first_pose_s=None, all_objects_s=None, first_pose_skipped="--skip-first-pose")
-    from .node_multi_track import multi_track_phase
+    from .multi_track import multi_track_phase
     result.update(multi_track_phase(args, model, use_depth, local))
     return result

@@ -7,8 +7,8 @@ as in KinectFusion), so no KD-tree is built and no normals are estimated from no
 iteration projects the moved points, reads the observed depth under them, keeps the pairs whose depth gap
 is inside a gate shrinking over the iterations (occluders in front and background behind fall out), and
 takes one Gauss-Newton step of the Huber-weighted point-to-plane error per object: all objects in one set
-of batched tensor operations. The rules (gate, Huber, step limits, damping) are those of
-:func:`.projective_icp.align_to_depth`, the single-object version on rendered samples.
+of batched array operations. Written here because no library does batched point-to-plane ICP
+against a depth image with per-object gates (Open3D registers one point cloud pair at a time).
 """
 from __future__ import annotations
 
@@ -18,6 +18,9 @@ import math
 import numpy as np
 import torch
 
+from ..geometry.depth import depth_under_points
+from ..geometry.transforms import twist_to_T
+
 MIN_MATCHES = 30
 MIN_ITERATIONS = 3             # before a negligible step may end an object's iterations
 CONVERGED_RAD = 1e-3           # a step below this rotation (~0.06°) and ...
@@ -25,47 +28,6 @@ CONVERGED_M = 3e-4             # ... this translation (0.3 mm) is negligible
 MAX_STEP_RAD = math.radians(10.0)   # largest rotation of one Gauss-Newton step
 NORMAL_STEP_PX = 2             # pixel step of the observed surface normal's finite differences
 NORMAL_MIN_COS = 0.7            # a match whose observed surface normal is further than ~45° from the model normal is dropped
-
-
-@dataclasses.dataclass
-class ObservedDepth:
-    """The depth image under camera-frame points [B, N, 3]: ``depth`` [B, N] metres (0 where the point is
-    behind the camera, outside the image or unmeasured), pixel centres ``u``, ``v`` [B, N] (long, clipped
-    to the image), ``inside`` [B, N] bool (in front of the camera and inside the image)."""
-
-    depth: torch.Tensor
-    u: torch.Tensor
-    v: torch.Tensor
-    inside: torch.Tensor
-
-
-def observed_depth_at(points: torch.Tensor, depth: torch.Tensor, K: torch.Tensor) -> ObservedDepth:
-    """Observed depth under each point (nearest pixel).
-
-    Args:
-        points: [B, N, 3] camera frame, metres. depth: [H, W] metres (0, NaN, inf, negative = missing).
-        K: [3, 3] intrinsics of ``depth``.
-    """
-    o, u, v, inside = _observe(points.numpy(), depth.numpy(), K.double().numpy())
-    return ObservedDepth(torch.from_numpy(o.astype(np.float32 if points.dtype == torch.float32 else np.float64)),
-                         torch.from_numpy(u), torch.from_numpy(v), torch.from_numpy(inside))
-
-
-def _observe(points: np.ndarray, depth: np.ndarray, K: np.ndarray
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """numpy body of :func:`observed_depth_at`: (depth [B, N], u [B, N], v [B, N], inside [B, N])."""
-    H, W = depth.shape
-    z = points[..., 2]
-    front = z > 1e-6
-    zs = np.where(front, z, 1.0)
-    u = np.rint(K[0, 0] * points[..., 0] / zs + K[0, 2])
-    v = np.rint(K[1, 1] * points[..., 1] / zs + K[1, 2])
-    inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    ui = np.clip(u, 0, W - 1).astype(np.int64)
-    vi = np.clip(v, 0, H - 1).astype(np.int64)
-    o = depth[vi, ui].astype(np.float64)
-    good = inside & np.isfinite(o) & (o > 0)
-    return np.where(good, o, 0.0), ui, vi, inside
 
 
 def _observed_normal_agrees(u: np.ndarray, v: np.ndarray, o: np.ndarray, n: np.ndarray, depth: np.ndarray,
@@ -91,22 +53,6 @@ def _observed_normal_agrees(u: np.ndarray, v: np.ndarray, o: np.ndarray, n: np.n
     known &= np.isfinite(norm2)
     agrees = (dot > 0) & (dot * dot >= (NORMAL_MIN_COS * NORMAL_MIN_COS) * norm2)
     return ~known | agrees
-
-
-def twist_to_T(x: np.ndarray) -> np.ndarray:
-    """[B, 4, 4] rigid motions of small twists x [B, 6] (wx, wy, wz, tx, ty, tz); rotation by Rodrigues."""
-    w = x[:, :3]
-    theta = np.sqrt((w * w).sum(1))
-    k = w / np.maximum(theta, 1e-12)[:, None]                                   # unit axis (0 for no turn)
-    s, c = np.sin(theta)[:, None, None], (1 - np.cos(theta))[:, None, None]
-    Kx = np.zeros((len(x), 3, 3))
-    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    Kx -= Kx.transpose(0, 2, 1)
-    T = np.zeros((len(x), 4, 4))
-    T[:, :3, :3] = np.eye(3) + s * Kx + c * (Kx @ Kx)
-    T[:, :3, 3] = x[:, 3:]
-    T[:, 3, 3] = 1
-    return T
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -168,7 +114,7 @@ def align_points_to_depth(points: torch.Tensor, normals: torch.Tensor, valid: to
         R, t = T[:, :3, :3], T[:, :3, 3]
         p = p0 @ R.transpose(0, 2, 1) + t[:, None]
         n = n0 @ R.transpose(0, 2, 1)
-        o, u, v, _ = _observe(p, depth_np, K_np)
+        o, u, v, _ = depth_under_points(p, depth_np, K_np)
         match = use & (o > 0) & (np.abs(o - p[..., 2]) < gate[:, None])
         match &= _observed_normal_agrees(u, v, o, n, depth_np, K_np)
         counts = match.sum(1)

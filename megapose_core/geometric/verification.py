@@ -29,8 +29,8 @@ OpenCV axes, metres):
     camera frame; ``contour_dirs`` [B, M, 2]: unit outward normal of the outline in the image plane
     (u, v; pointing away from the object); ``contour_valid`` [B, M] bool.
 
-* :class:`Observation` — ``depth`` [H, W] metres (0, NaN, inf and negative values = no measurement),
-  ``rgb`` [H, W, 3] uint8 (or float in [0, 1]), ``K`` [3, 3] of that image (:func:`observation` wraps
+* :class:`Frame` — ``depth`` [H, W] metres (0, NaN, inf and negative values = no measurement),
+  ``rgb`` [H, W, 3] uint8 (or float in [0, 1]), ``K`` [3, 3] of that image (:func:`frame_of` wraps
   numpy images without copying them).
 * ``boxes`` [B, 4] (x1, y1, x2, y2) detection boxes, or None (tracking: no coverage term).
 
@@ -44,7 +44,10 @@ import dataclasses
 import numpy as np
 import torch
 
-from .depth_agreement import box_iou, depth_agreement, masked_boxes
+from ..geometry.boxes import box_iou, masked_boxes
+from ..geometry.depth import sample_depth, sample_image
+from ..geometry.pixels import camera_to_pixels
+from .depth_agreement import depth_agreement
 
 
 @dataclasses.dataclass
@@ -74,7 +77,7 @@ class PoseSamples:
 
 
 @dataclasses.dataclass
-class Observation:
+class Frame:
     """One RGB-D frame: ``depth`` [H, W] metres (0, NaN, inf, negative = missing), ``rgb`` [H, W, 3] uint8 or
     float in [0, 1], ``K`` [3, 3]."""
 
@@ -83,13 +86,13 @@ class Observation:
     K: torch.Tensor
 
 
-def observation(depth: np.ndarray, rgb: np.ndarray, K: np.ndarray) -> Observation:
-    """:class:`Observation` of a depth image [H, W] metres (0, NaN, inf, negative = missing), an RGB image
+def frame_of(depth: np.ndarray, rgb: np.ndarray, K: np.ndarray) -> Frame:
+    """:class:`Frame` of a depth image [H, W] metres (0, NaN, inf, negative = missing), an RGB image
     [H, W, 3] uint8 and K [3, 3]; no copy of the images (the invalid depth values are cleaned where they
-    are read, :func:`sample_depth`)."""
-    return Observation(torch.from_numpy(np.asarray(depth, dtype=np.float32)),
-                       torch.from_numpy(np.asarray(rgb, dtype=np.uint8)),
-                       torch.as_tensor(np.asarray(K, dtype=np.float64).reshape(3, 3)))
+    are read, :func:`~megapose_core.geometry.depth.sample_depth`)."""
+    return Frame(torch.from_numpy(np.asarray(depth, dtype=np.float32)),
+                 torch.from_numpy(np.asarray(rgb, dtype=np.uint8)),
+                 torch.as_tensor(np.asarray(K, dtype=np.float64).reshape(3, 3)))
 
 
 @dataclasses.dataclass
@@ -158,41 +161,6 @@ class Verification:
         return [dict(zip(self.TERMS, row)) for row in zip(*columns)]
 
 
-def project(points: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Pixel coordinates u, v [B, N] (float) of camera-frame points [B, N, 3] with K [3, 3] (z clamped
-    to 1 mm: points behind the camera land far outside the image)."""
-    z = points[..., 2].clamp_min(1e-3)
-    u = K[0, 0] * points[..., 0] / z + K[0, 2]
-    v = K[1, 1] * points[..., 1] / z + K[1, 2]
-    return u, v
-
-
-def _project(points: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """numpy :func:`project`: u, v [B, N] of points [B, N, 3]."""
-    z = np.maximum(points[..., 2], 1e-3)
-    return K[0, 0] * points[..., 0] / z + K[0, 2], K[1, 1] * points[..., 1] / z + K[1, 2]
-
-
-def _sample(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest-pixel values of ``image`` [H, W] or [H, W, C] at float pixel coordinates u, v [B, N]:
-    (values [B, N] or [B, N, C], 0 outside the image; ``inside`` [B, N] bool)."""
-    H, W = image.shape[:2]
-    inside = (u > -0.5) & (u < W - 0.5) & (v > -0.5) & (v < H - 0.5)
-    ui = np.clip(u + 0.5, 0, W - 1).astype(np.int64)
-    vi = np.clip(v + 0.5, 0, H - 1).astype(np.int64)
-    values = image[vi, ui]
-    values[~inside] = 0
-    return values, inside
-
-
-def _sample_depth(depth: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_sample` of a depth image [H, W] (float64 values), every invalid value (0, NaN, inf,
-    negative) read as 0 (no measurement)."""
-    values, inside = _sample(depth, u, v)
-    values = values.astype(np.float64)
-    return np.where(np.isfinite(values) & (values > 0), values, 0.0), inside
-
-
 def _outline_support(points: np.ndarray, dirs: np.ndarray, valid: np.ndarray, depth: np.ndarray, K: np.ndarray,
                      s: VerificationSettings) -> tuple[np.ndarray, np.ndarray]:
     """(fraction [B] of the confirmed outline samples across which the observed depth jumps, number [B] of
@@ -204,17 +172,17 @@ def _outline_support(points: np.ndarray, dirs: np.ndarray, valid: np.ndarray, de
     outward distances, the observed depth is missing (sensors lose depth at edges), outside the image
     (the object is cut by the border: not counted), or more than ``jump`` away from ``o_in``.
     """
-    u, v = _project(points, K)
+    u, v = camera_to_pixels(points, K)
     z = points[..., 2]
     du, dv = dirs[..., 0], dirs[..., 1]
-    o_in, in_ok = _sample_depth(depth, u - s.contour_inside_px * du, v - s.contour_inside_px * dv)
+    o_in, in_ok = sample_depth(depth, u - s.contour_inside_px * du, v - s.contour_inside_px * dv)
     measured = valid & in_ok & (o_in > 0)
     occluded = measured & (o_in < z - s.contour_tau)
     confirmed = measured & (np.abs(o_in - z) < s.contour_tau)
     jumps = np.zeros_like(confirmed)
     out_of_view = np.zeros_like(confirmed)
     for px in s.contour_outside_px:
-        o_out, out_ok = _sample_depth(depth, u + px * du, v + px * dv)
+        o_out, out_ok = sample_depth(depth, u + px * du, v + px * dv)
         out_of_view |= ~out_ok
         jumps |= out_ok & ((o_out <= 0) | (np.abs(o_out - o_in) > s.jump))
     counted = measured & ~occluded & ~(out_of_view & ~jumps)
@@ -240,8 +208,8 @@ def _color_similarity(points: np.ndarray, colors: np.ndarray | None, has_color: 
     B = points.shape[0]
     if colors is None:
         return np.full(B, np.nan), np.zeros(B, np.int64)
-    u, v = _project(points, K)
-    image_rgb, inside = _sample(rgb, u, v)
+    u, v = camera_to_pixels(points, K)
+    image_rgb, inside = sample_image(rgb, u, v)
     image_rgb = image_rgb.astype(np.float64) / (255.0 if rgb.dtype == np.uint8 else 1.0)
     usable = (agree & inside & has_color[:, None] & np.isfinite(colors).all(-1)
               & (image_rgb.mean(-1) > s.dark) & (colors.mean(-1) > s.dark))
@@ -256,7 +224,7 @@ def _ramp(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
     return np.clip((x - lo) / (hi - lo), 0, 1)
 
 
-def verify(samples: PoseSamples, obs: Observation, boxes: torch.Tensor | None = None,
+def verify(samples: PoseSamples, obs: Frame, boxes: torch.Tensor | None = None,
            settings: VerificationSettings | None = None) -> Verification:
     """Verification of B poses (module docstring for the input contract).
 
@@ -274,8 +242,8 @@ def verify(samples: PoseSamples, obs: Observation, boxes: torch.Tensor | None = 
     # numpy inside: for a few thousand samples the per-operation cost of torch would dominate.
     as64 = lambda x: x.numpy().astype(np.float64, copy=False)  # noqa: E731
     points, valid, K = as64(samples.points), samples.valid.numpy(), obs.K.double().numpy()
-    u, v = _project(points, K)
-    observed, _ = _sample_depth(obs.depth.numpy(), u, v)
+    u, v = camera_to_pixels(points, K)
+    observed, _ = sample_depth(obs.depth.numpy(), u, v)
     z = np.where(valid, points[..., 2], 0.0)
     agreement = depth_agreement(torch.from_numpy(z), torch.from_numpy(observed), s.depth_tau)
     agree = valid & (observed > 0) & (np.abs(observed - z) < s.depth_tau)
@@ -284,9 +252,8 @@ def verify(samples: PoseSamples, obs: Observation, boxes: torch.Tensor | None = 
         # Samples beyond the image border count at the border: an object cut by the border fills the
         # (clipped) box of its whole silhouette, as a detector's amodal box clipped to the image.
         H, W = obs.depth.shape
-        vis_box = masked_boxes(agreement.visible, torch.from_numpy(np.clip(u, 0, W - 1)),
-                               torch.from_numpy(np.clip(v, 0, H - 1)))
-        coverage = box_iou(vis_box, boxes.to(torch.float32)).double().numpy()
+        vis_box = masked_boxes(agreement.visible.numpy(), np.clip(u, 0, W - 1), np.clip(v, 0, H - 1))
+        coverage = box_iou(vis_box, boxes.double().numpy())
     else:
         coverage = np.ones(len(points))
     outline, n_contour = _outline_support(as64(samples.contour_points), as64(samples.contour_dirs),
