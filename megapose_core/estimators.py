@@ -26,13 +26,11 @@ DEFAULT_NAME = "default"       # the embedded networks (megapose_core.models.emb
 class ModelChoice:
     """What a model request resolves to: ``name`` of the model that will run (for run folders,
     ``<coarse run>+<refiner run>``), ``geometric`` (the training-free model, else networks), ``note`` why it
-    is not the one asked for ("" when it is), ``needs_depth`` (it refuses to run without depth; a network
-    model that needs depth says so only once its weights are read)."""
+    is not the one asked for ("" when it is)."""
 
     name: str
     geometric: bool
     note: str = ""
-    needs_depth: bool = False
 
 
 def resolve_model(model: str = DEFAULT_NAME, use_depth: bool = False, coarse_run_dir: str | Path | None = None,
@@ -57,7 +55,7 @@ def resolve_model(model: str = DEFAULT_NAME, use_depth: bool = False, coarse_run
         raise DepthRequired("model 'geometric' scores poses against the depth image: it needs depth (the node: "
                             "use_depth:=true, with depth remapped to the depth stream registered to the colour "
                             "image; the CLIs: --depth; Python: use_depth=True)")
-    return ModelChoice(model, geometric=model == GEOMETRIC_NAME, note=note, needs_depth=model == GEOMETRIC_NAME)
+    return ModelChoice(model, geometric=model == GEOMETRIC_NAME, note=note)
 
 
 def create_estimator(meshes_dir: str | Path, mesh_units: str = "mm", model: str = DEFAULT_NAME,

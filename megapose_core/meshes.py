@@ -63,10 +63,6 @@ class Mesh:
         """Largest distance between two vertices (metres), the BOP definition of the object diameter."""
         return float(_max_pairwise_distance(self.vertices))
 
-    @property
-    def diameter_aabb(self) -> float:
-        """Norm of the bounding-box extents (metres): the official MeshDataBase fallback diameter."""
-        return float(np.linalg.norm(self.extents))
 
 
 def _max_pairwise_distance(points: np.ndarray) -> float:

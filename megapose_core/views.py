@@ -13,7 +13,6 @@ import torch
 from .geometry.crops import CROP_HW, crop_geometry
 from .geometry.transforms import invert_T, make_T
 
-N_REFINER_VIEWS = 4
 # Offsets of the extra views in the helper camera's (right, forward, up) axes, in units of |anchor|.
 FRONT_3VIEWS_OFFSETS = ((0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (-1.0, 0.0, 0.0))
 # Camera rotation of an extra view when the pose is not finite: what the official fallback (identity

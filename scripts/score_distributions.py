@@ -35,7 +35,19 @@ from megapose_core.examples import bundled_example  # noqa: E402
 from megapose_core.estimation.results import Detection  # noqa: E402
 from megapose_core.geometric import GeometricPoseEstimator  # noqa: E402
 
-TERMS = ("score", "depth", "outline", "color", "coverage")
+TERMS = ("score", "depth", "outline", "color", "coverage", "hidden")
+HELD_OUT = ("YCB-V 629 (held out)",)       # groups not used to fit the combination
+UNCONFIRMED = ("GT box obj_000001: obj_000001",)   # right but 20 % visible: neither side of the fit
+# Cases given by their terms (depth, coverage, outline, colour, hidden; NaN colour: a mesh without colours):
+# what the combination must do by construction, fitted together with the measured cases.
+INTENT_CASES = [
+    ("right face, every term confirming", True, (1.0, 1.0, 1.0, 1.0, 0.0)),
+    ("piece of a wall of the same colour: the surface continues all around", False, (1.0, 1.0, 0.0, 1.0, 0.0)),
+    ("piece of a wall, mesh without colours", False, (1.0, 1.0, 0.0, float("nan"), 0.0)),
+    ("right shape, colours that match nowhere", False, (1.0, 1.0, 1.0, 0.0, 0.0)),
+    ("right box ~75 % visible beside neighbours at its depth (a real frame: outline 0.19)", True,
+     (0.92, 0.93, 0.19, float("nan"), 0.0)),
+]
 YCBV_WRONG_BOXES = {"board": (450, 220, 580, 460), "mustard": (395, 105, 478, 350), "banana": (205, 298, 400, 398),
                     "drill": (65, 205, 325, 350), "black_box": (25, 30, 190, 225)}
 
@@ -87,13 +99,17 @@ def lmo_cases(shared: Path) -> list[dict]:
     for d in json.loads((REPO / "test" / "data" / "lmo_image3_wrong_detections.json").read_text()):
         x, y, w, h = d["bbox"]
         dets.append((d["region"], f"obj_{d['category_id']:06d}", (x, y, x + w, y + h)))
+    gt_boxes = [(label, box) for name, label, box in dets if name.startswith("GT box")]
+    wrong_labels = [(f"GT box {owner} under {other}", other, box) for owner, box in gt_boxes for other, _ in gt_boxes
+                    if other != owner]
     est = GeometricPoseEstimator.create(lmo / "models")
     points = {label: read_ply_vertices(lmo / "models_eval" / f"{label}.ply") / 1000.0 for label in gt}
     out = []
-    for (name, label, box), r in zip(dets, est.estimate(rgb, K, [Detection(l, b) for _, l, b in dets], depth=depth)):
-        if r.ok:
-            right = adds(points[label], r.TCO, gt[label]) < 0.1 * infos[str(int(label[4:]))]["diameter"] / 1000.0
-            out.append(case("LM-O 3 estimate", f"{name}: {label}", right, r))
+    for group, batch in (("LM-O 3 estimate", dets), ("LM-O 3 wrong label", wrong_labels)):
+        for (name, label, box), r in zip(batch, est.estimate(rgb, K, [Detection(l, b) for _, l, b in batch], depth=depth)):
+            if r.ok:
+                right = adds(points[label], r.TCO, gt[label]) < 0.1 * infos[str(int(label[4:]))]["diameter"] / 1000.0
+                out.append(case(group, f"{name}: {label}" if group == "LM-O 3 estimate" else name, right, r))
     labels = [label for label in gt if label != "obj_000001"]      # the ape: 20 % visible, not found
     timings = []
     for r in est.track(rgb, K, [(label, gt[label]) for label in labels], depth=depth):
@@ -163,8 +179,6 @@ def plot(cases: list[dict], path: Path, threshold: float = 0.3) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from megapose_core.geometric.verification import VerificationSettings
-    settings = VerificationSettings()
     groups = list(dict.fromkeys(c["group"] for c in cases))
     fig, axes = plt.subplots(1, len(TERMS), figsize=(3.2 * len(TERMS), 0.9 + 0.55 * len(groups) * 2), sharey=True)
     rng = np.random.default_rng(0)
@@ -178,12 +192,9 @@ def plot(cases: list[dict], path: Path, threshold: float = 0.3) -> None:
         if term == "score":
             ax.axvline(threshold, color="k", lw=1, ls="--")
             ax.text(threshold + 0.01, len(rows) - 0.6, "score_threshold 0.3", fontsize=7)
-        ramp = {"outline": (settings.outline_lo, settings.outline_hi), "color": (settings.color_lo, settings.color_hi)}
-        for x in ramp.get(term, ()):
-            ax.axvline(x, color="grey", lw=0.8, ls=":")
         ax.set_xlim(-0.03, 1.03)
         titles = {"color": "color (meshes with colours)", "coverage": "coverage (estimates; 1 when tracking)",
-                  "outline": "outline (dotted: its ramp)"}
+                  "hidden": "hidden (counts against)", "score": "score (the combination)"}
         ax.set_title(titles.get(term, term), fontsize=9)
         ax.grid(axis="x", alpha=0.3)
     axes[0].set_yticks(range(len(rows)))
@@ -195,10 +206,37 @@ def plot(cases: list[dict], path: Path, threshold: float = 0.3) -> None:
     fig.savefig(path, dpi=110)
 
 
+def fit_weights(cases: list[dict], l2: float = 0.3, threshold: float = 0.3) -> dict:
+    """The combination's weights (``VerificationSettings.weights``) from the cases: a logistic regression of
+    right vs wrong on the features of ``combination_features`` with non-negative weights (each term can
+    only count the way it means), then the intercept moved so that ``threshold`` sits in the middle of
+    the gap (in logit) between the lowest right and the highest wrong case. Held-out groups and the
+    unconfirmed case are left out."""
+    from scipy.optimize import minimize
+    from megapose_core.geometric.verification import VerificationSettings, combination_features
+    s = VerificationSettings()
+    used = [c for c in cases if c["group"] not in HELD_OUT and not any(c["name"].startswith(u) for u in UNCONFIRMED)]
+    used += [dict(zip(("depth", "coverage", "outline", "color", "hidden"), terms), right=right)
+             for _, right, terms in INTENT_CASES]
+    X = combination_features(*(np.array([c[k] for c in used]) for k in ("depth", "coverage", "outline", "color", "hidden")), s)
+    y = np.array([c["right"] for c in used], dtype=np.float64)
+
+    def loss(w):
+        z = X @ w[1:] + w[0]
+        return float(np.sum(np.logaddexp(0, z) - y * z) + l2 * np.sum(w[1:] ** 2))
+    w = minimize(loss, np.zeros(6), method="L-BFGS-B", bounds=[(None, None)] + [(0, None)] * 5).x
+    z = X @ w[1:] + w[0]
+    low_right, high_wrong = float(z[y == 1].min()), float(z[y == 0].max())
+    w[0] += np.log(threshold / (1 - threshold)) - (low_right + high_wrong) / 2
+    return dict(weights=[round(float(v), 2) for v in w], gap_logit=round(low_right - high_wrong, 2),
+                n_right=int(y.sum()), n_wrong=int((1 - y).sum()))
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--shared", type=Path, default=REPO.parent / "shared", help="the shared/ folder with data/")
     p.add_argument("--out", type=Path, default=REPO / "docs" / "score_distributions.png")
+    p.add_argument("--fit", action="store_true", help="also fit the combination's weights (printed in the JSON)")
     args = p.parse_args(argv)
     t0 = time.perf_counter()
     cases = lmo_cases(args.shared) + ycbv_cases(args.shared) + bundled_cases()
@@ -208,6 +246,8 @@ def main(argv=None) -> int:
     summary = dict(n_right=len(right), n_wrong=len(wrong), right_min=min(right), wrong_max=max(wrong),
                    n_right_below_0_3=sum(s < 0.3 for s in right), n_wrong_at_or_above_0_3=sum(s >= 0.3 for s in wrong),
                    seconds=round(time.perf_counter() - t0, 1), plot=str(args.out), cases=cases)
+    if args.fit:
+        summary["fit"] = fit_weights(cases)
     print(json.dumps(summary))
     return 0
 

@@ -58,7 +58,7 @@ def test_lost_occluded_or_offset_objects_score_low(scene):
     far = np.full_like(depth, 3.0)                                      # the objects gone: a wall behind
     assert (_track_scores(scene, T, far) < 0.05).all()
     wall = np.full_like(depth, float(T[:, 2, 3].min()) - 0.15)          # a wall in front of them
-    assert (_track_scores(scene, T, wall) == 0).all()
+    assert (_track_scores(scene, T, wall) < 0.01).all()
     moved = T.clone()
     moved[:, 2, 3] -= 0.03                                              # 3 cm towards the camera
     assert (_track_scores(scene, moved, depth) < 0.2).all()

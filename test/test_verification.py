@@ -1,9 +1,10 @@
-"""The verification score of the ``geometric`` model (``inference/verification.py``, ``pose_samples.py``):
-its terms on synthetic scenes with known answers, and on LM-O image 3 (real Kinect depth) the issue's
-numbers: 24 detections that cannot give a right pose (8 regions picked by looking at the image, each under
-two LM-O labels, and every GT box under another object's label: ``test/data``) must all score below the
-node's ``score_threshold`` 0.3, the right poses of the GT boxes above it; a track that slides off its
-object, or whose object is removed, drops below 0.3."""
+"""The verification score of the ``geometric`` model (``geometric/verification.py``, ``pose_samples.py``):
+its terms and their combination on synthetic scenes with known answers, and on LM-O image 3 (real Kinect
+depth): 24 detections that cannot give a right pose (8 regions picked by looking at the image, each under
+two LM-O labels, and every GT box under another object's label: ``test/data``) and every GT box under each
+of the 7 other labels (56) must all score below the node's ``score_threshold`` 0.3, the right poses of the
+GT boxes above it; a track that slides off its object, or whose object is removed, drops below 0.3; a box
+beside neighbours at its depth keeps its score."""
 import json
 from pathlib import Path
 
@@ -17,7 +18,8 @@ from megapose_core.evaluation.bop_io import read_ply_vertices
 from megapose_core.estimation.results import Detection
 from megapose_core.estimators import create_estimator
 from megapose_core.geometric.pose_samples import samples_from_view_points
-from megapose_core.geometric.verification import Frame, PoseSamples, frame_of, verify
+from megapose_core.geometric.verification import (Frame, PoseSamples, VerificationSettings, combined_score, frame_of,
+                                                  verify)
 from render_samples import outline_of_render, samples_from_renders
 
 SCORE_THRESHOLD = 0.3       # the node's default score_threshold
@@ -68,23 +70,23 @@ def _square_samples(centre_xy, z, color, has_color=True) -> PoseSamples:
 
 def test_right_pose_is_confirmed_by_outline_and_colour():
     v = verify(_square_samples((0, 0), FACE_Z, RED), _scene())
-    assert v.depth[0] > 0.95 and v.outline[0] > 0.95 and v.color[0] > 0.95
-    assert v.score[0] > 0.9 and v.n_contour[0] == 100
+    assert v.depth[0] > 0.95 and v.outline[0] > 0.95 and v.color[0] > 0.95 and v.hidden[0] == 0
+    assert v.score[0] > 0.8 and v.n_contour[0] == 100
 
 
 def test_piece_of_the_wall_is_refuted_by_its_outline():
     """The same face placed on the wall (grey like the wall, so colour agrees too): depth agrees, but the
     wall continues past the outline."""
     v = verify(_square_samples((0.2, 0.0), WALL_Z, GREY), _scene())
-    assert v.depth[0] > 0.95 and v.outline[0] < 0.05
-    assert v.score[0] < 0.05
+    assert v.depth[0] > 0.95 and v.outline[0] < 0.05 and v.color[0] > 0.95
+    assert v.score[0] < 0.2
 
 
 def test_wrong_colour_is_refuted_and_uncoloured_meshes_skip_the_term():
     v = verify(_square_samples((0, 0), FACE_Z, GREEN), _scene())
-    assert v.depth[0] > 0.95 and v.outline[0] > 0.95 and v.color[0] < 0.05 and v.score[0] < 0.05
+    assert v.depth[0] > 0.95 and v.outline[0] > 0.95 and v.color[0] < 0.05 and v.score[0] < 0.25
     v = verify(_square_samples((0, 0), FACE_Z, GREEN, has_color=False), _scene())
-    assert torch.isnan(v.color[0]) and v.score[0] > 0.9
+    assert torch.isnan(v.color[0]) and v.score[0] > 0.8
 
 
 def test_occluded_outline_counts_neither_way():
@@ -99,6 +101,35 @@ def test_outline_cut_by_the_image_border_is_not_counted():
     depth[94:147, :27] = FACE_Z
     v = verify(_square_samples((x, 0), FACE_Z, RED, has_color=False), frame_of(depth, np.zeros((H, W, 3), np.uint8), K_SYN))
     assert 40 <= v.n_contour[0] <= 75 and v.outline[0] > 0.9
+
+
+def test_a_face_sunk_behind_a_surface_is_hidden_and_one_occluded_from_outside_is_not():
+    """The face 3 cm behind the wall of a frame where the wall covers its middle (an object inside an observed
+    surface: hidden among its own visible points), against the face with a bar over its left edge (hidden
+    part outside the visible part's box)."""
+    depth = np.full((H, W), WALL_Z, np.float32)
+    half_px = int(round(500 * HALF / FACE_Z))
+    depth[120 - half_px:120 + half_px, 160 - half_px:160 + half_px] = FACE_Z
+    depth[120 - half_px // 2:120 + half_px // 2, 160 - half_px // 2:160 + half_px // 2] = FACE_Z - 0.03
+    sunk = verify(_square_samples((0, 0), FACE_Z, RED), frame_of(depth, np.full((H, W, 3), 128, np.uint8), K_SYN))
+    side = verify(_square_samples((0, 0), FACE_Z, RED), _scene(occluder=True))
+    assert 0.2 < sunk.hidden[0] < 0.3 and side.hidden[0] == 0       # a quarter of the face's area is behind
+    assert sunk.score[0] < side.score[0]
+
+
+def test_combination_lets_strong_terms_outweigh_a_weak_one_but_not_a_refuting_one():
+    """The issue's frame: a right box ~75 % visible beside neighbours at its depth, depth 0.92, coverage 0.93,
+    outline 0.19 (no colours): confirmed. A piece of a larger surface (outline 0) or the right shape in colours
+    that match nowhere (colour 0), every other term perfect: not confirmed."""
+    s = VerificationSettings()
+    score = lambda *t: float(combined_score(*(np.array([v], dtype=np.float64) for v in t), s)[0])  # noqa: E731
+    assert score(0.92, 0.93, 0.19, np.nan, 0.0) >= SCORE_THRESHOLD
+    assert score(0.92, 0.93, 0.19, np.nan, 0.0) < score(0.92, 0.93, 0.45, np.nan, 0.0)
+    assert score(1.0, 1.0, 0.0, 1.0, 0.0) < SCORE_THRESHOLD and score(1.0, 1.0, 0.0, np.nan, 0.0) < SCORE_THRESHOLD
+    assert score(1.0, 1.0, 1.0, 0.0, 0.0) < SCORE_THRESHOLD
+    assert score(1.0, 1.0, 1.0, 1.0, 0.0) > 0.8 and score(0.0, 1.0, 1.0, 1.0, 0.0) < 0.01
+    # Above outline_full and color_full, more of them adds nothing to the score (it orders poses: rank).
+    assert score(0.9, 0.9, 0.45, 0.6, 0.0) == pytest.approx(score(0.9, 0.9, 1.0, 1.0, 0.0))
 
 
 def test_coverage_is_the_box_iou_of_the_visible_surface():
@@ -129,6 +160,65 @@ def test_outline_of_a_rendered_disc_points_outward():
     assert np.all((dirs * radial / r[:, None]).sum(1) > 0.85)
     samples = samples_from_renders(depth[None], K[None], None, [False])
     assert samples.points.shape == (1, int((depth > 0).sum()), 3) and samples.colors is None
+
+
+# -- a crowded shelf ------------------------------------------------------------------------------------------
+def _shelf_scene(tmp_path):
+    """A 12 × 8 × 6 cm box on a shelf floor 80 cm away, a back wall 15 cm behind it, a box flush against its
+    right side and a smaller one on its top (their fronts 5 mm behind its front: a third of its outline runs
+    along neighbours at about its depth), a 2 cm post 15 cm in front of it; Kinect-like depth noise.
+    Returns (estimator of the box alone, depth [H, W], the same depth without the box, K, the box's pose,
+    its visible fraction)."""
+    import trimesh
+    from megapose_core.geometric import GeometricPoseEstimator
+    from megapose_core.meshes import Mesh
+    trimesh.creation.box(extents=(120.0, 80.0, 60.0)).export(tmp_path / "box.ply")
+    est = GeometricPoseEstimator.create(tmp_path, viewpoint_cache_dir=False)
+    floor_y, z = 0.12, 0.8
+
+    def at(t):
+        T = np.eye(4)
+        T[:3, 3] = t
+        return T
+    parts = {"right": ((0.12, 0.08, 0.06), (0.1205, floor_y - 0.04, z + 0.005)),
+             "top": ((0.06, 0.06, 0.06), (0.03, floor_y - 0.1105, z + 0.005)),
+             "floor": ((1.5, 0.02, 1.5), (0.0, floor_y + 0.01, z + 0.4)),
+             "wall": ((1.5, 1.0, 0.02), (0.0, floor_y - 0.5, z + 0.18)),
+             "post": ((0.02, 0.4, 0.02), (-0.02, floor_y - 0.2, z - 0.15))}
+    meshes = []
+    for name, (extents, _) in parts.items():
+        m = trimesh.creation.box(extents=extents)
+        meshes.append(Mesh(name, None, np.asarray(m.vertices), np.asarray(m.faces), None, None, None,
+                           np.asarray(m.vertex_normals)))
+    est.renderer.add_meshes(meshes)
+    T = at((0.0, floor_y - 0.04, z))
+    H, W = 480, 640
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    labels = ["box", *parts]
+    poses = torch.from_numpy(np.stack([T] + [at(c) for _, c in parts.values()])).float()
+    rendered = est.renderer.render_depth(labels, poses, torch.from_numpy(K).float()[None].expand(len(labels), 3, 3),
+                                         (H, W))[:, 0].numpy()
+    rendered = np.where(rendered > 0, rendered, np.inf)
+    scene = rendered.min(0)
+    own = np.isfinite(rendered[0])
+    visible = own & (rendered[0] <= scene + 1e-6)
+    noise = np.random.default_rng(0).normal(0, 1.5e-3, scene.shape)
+    empty = rendered[1:].min(0)
+    return (est, (scene + noise * scene ** 2).astype(np.float32), (empty + noise * empty ** 2).astype(np.float32), K, T,
+            visible.sum() / own.sum())
+
+
+def test_a_box_beside_neighbours_at_its_depth_keeps_its_score_at_its_right_pose(tmp_path):
+    est, depth, empty, K, T, visible = _shelf_scene(tmp_path)
+    rgb = np.full(depth.shape + (3,), 120, np.uint8)
+    r = est.track(rgb, K, [("box", T)], depth=depth, n_refiner_iterations=0)[0]
+    print("visible", round(float(visible), 2), {k: round(v, 2) for k, v in r.verification.items()})
+    assert 0.7 <= visible <= 0.85
+    assert r.verification["outline"] < 0.8 and r.verification["depth"] > 0.9     # the neighbours cost outline
+    assert r.score >= SCORE_THRESHOLD
+    # The same shelf without the box: its neighbours alone do not confirm it (a pose straddling the box and
+    # its same-sized neighbour would be confirmed: geometry alone cannot tell them apart, docs/geometric_model.md).
+    assert est.track(rgb, K, [("box", T)], depth=empty, n_refiner_iterations=0)[0].score < 0.1
 
 
 # -- LM-O image 3 -------------------------------------------------------------------------------------------
@@ -197,12 +287,28 @@ def test_lmo_image3_wrong_detections_score_below_threshold(lmo_scored):
     assert [r[:4] for r in wrong if r[3] >= SCORE_THRESHOLD] == []
     seen = [r for r in right if r[1] != MOSTLY_HIDDEN]
     assert len(seen) == 7 and all(r[3] >= SCORE_THRESHOLD for r in seen), [r[:4] for r in right]
-    assert max(r[3] for r in wrong) < 0.25 and min(r[3] for r in seen) > 0.45
+    assert max(r[3] for r in wrong) < 0.2 and min(r[3] for r in seen) > 0.38
     # The ape, 20 % visible behind the others: when its pose comes out right, the little of it that shows
-    # confirms it only weakly (0.08 today): below the threshold, an unconfirmed pose rather than a wrong one.
+    # confirms it only weakly (0.05 today): below the threshold, an unconfirmed pose rather than a wrong one.
     assert all(r[3] < max(r[3] for r in seen) for r in right if r[1] == MOSTLY_HIDDEN)
     for r in rows:
         assert 0.0 <= r[3] <= 1.0
+
+
+def test_lmo_image3_every_gt_box_under_every_other_label_scores_below_threshold(lmo_dir, lmo_image3, lmo_estimator):
+    """The most common detector error: an object seen, named wrong. Each of the 8 GT boxes under each of the
+    7 other labels (56 pairs): no confident pose — among them the driller's mesh fitted into the cat and the
+    glue's into the egg box, which scored 0.40 and 0.42 before the hidden term and the combination."""
+    rgb, depth, K, gt = lmo_image3
+    pairs = [(owner, other) for owner in gt for other in gt if other != owner]
+    results = lmo_estimator.estimate(rgb, K, [Detection(other, gt[owner][1]) for owner, other in pairs], depth=depth)
+    scores = {pair: r.score for pair, r in zip(pairs, results) if r.ok}
+    for (owner, other), r in zip(pairs, results):
+        print(f"{owner} box as {other}: {r.score:.3f}", {k: round(v, 2) for k, v in (r.verification or {}).items()})
+    assert len(scores) >= 50
+    assert {pair: round(v, 3) for pair, v in scores.items() if v >= SCORE_THRESHOLD} == {}
+    assert max(scores.values()) < 0.25
+    assert scores[("obj_000006", "obj_000008")] < 0.2 and scores[("obj_000010", "obj_000011")] < 0.2
 
 
 def test_lmo_image3_outline_term_separates_a_piece_of_the_board(lmo_scored):

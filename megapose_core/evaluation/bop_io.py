@@ -88,10 +88,6 @@ class Bop19Results:
         """[N] bool: R and t are all finite (NaN / inf poses are evaluated as misses)."""
         return np.isfinite(self.R).all(axis=(1, 2)) & np.isfinite(self.t).all(axis=1)
 
-    def subset(self, mask_or_index) -> "Bop19Results":
-        idx = np.asarray(mask_or_index)
-        return Bop19Results(self.scene_id[idx], self.im_id[idx], self.obj_id[idx], self.score[idx],
-                            self.R[idx], self.t[idx], self.time[idx], self.line[idx], list(self.skipped))
 
     @classmethod
     def from_rows(cls, rows: Iterable[dict]) -> "Bop19Results":
@@ -441,7 +437,4 @@ class BopDataset:
                     return int(im.shape[1]), int(im.shape[0])
         raise BopDataError(f"cannot tell the image size: no camera.json in {self.root} and no image in {d}")
 
-    def target_index(self) -> dict[tuple[int, int, int], int]:
-        """(scene_id, im_id, obj_id) -> index into ``targets`` (unique: duplicates are rejected on load)."""
-        return {(t.scene_id, t.im_id, t.obj_id): i for i, t in enumerate(self.targets)}
 

@@ -95,9 +95,6 @@ class MetricResult:
         with np.errstate(invalid="ignore", divide="ignore"):
             return np.where(self.obj_targets[:, None] > 0, self.obj_tp / np.maximum(self.obj_targets[:, None], 1), 0.0)
 
-    def obj_average_recall(self) -> dict[int, float]:
-        return {o: float(np.mean(r)) for o, r in zip(self.obj_ids, self.obj_recall)}
-
     def as_dict(self) -> dict:
         d = {"thresholds": [float(v) for v in self.thresholds], "tp": [int(v) for v in self.tp],
              "n_targets": int(self.n_targets), "recall": [float(v) for v in self.recall],

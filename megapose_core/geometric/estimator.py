@@ -126,7 +126,8 @@ class GeometricPoseEstimator(PoseEstimator):
         return cls(MeshDatabase.from_folder(meshes_dir, units=mesh_units, labels=labels), merged)
 
     def describe(self) -> dict:
-        return {"model": self.model_name, "viewpoint_models_mb": round(self.viewpoints.nbytes / 2 ** 20, 1)}
+        return {"model": self.model_name, "viewpoint_models_mb": round(self.viewpoints.nbytes / 2 ** 20, 1),
+                "viewpoint_models_load_s": round(self.viewpoint_load_s, 2)}
 
     def diagonal(self, label: str) -> float:
         """Diagonal of the mesh's bounding box (metres), the scale of the coarse agreement band."""
@@ -284,7 +285,7 @@ class GeometricPoseEstimator(PoseEstimator):
         n = TCO_k.shape[1]
         _, checked = self._verify(label_idx.repeat_interleave(n), TCO_k.reshape(-1, 4, 4), frame,
                                   boxes.repeat_interleave(n, 0))
-        ranked = checked.score.reshape(D, n).double() + 1e-6 * final.double()
+        ranked = checked.rank.reshape(D, n).double() + 1e-6 * final.double()
         best = torch.sort(ranked, dim=1, descending=True, stable=True).indices[:, 0]                    # [D]
         rows = torch.arange(D)
         TCO_best, pick = TCO_k[rows, best], rows * n + best

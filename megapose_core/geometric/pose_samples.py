@@ -32,6 +32,6 @@ def samples_from_view_points(vp: ViewPoints, K: torch.Tensor, has_color: torch.T
     norm = dirs.norm(dim=-1, keepdim=True)
     contour_valid = vp.contour_valid & (norm[..., 0] > 1e-6) & (c[..., 2] > 0)
     return PoseSamples(points=vp.points.double(), valid=vp.valid & (vp.points[..., 2] > 0),
-                       colors=None if vp.colors is None else vp.colors.double(),
+                       colors=vp.colors.double(),
                        has_color=torch.as_tensor(has_color, dtype=torch.bool).reshape(len(vp.points)),
                        contour_points=c, contour_dirs=dirs / norm.clamp_min(1e-9), contour_valid=contour_valid)

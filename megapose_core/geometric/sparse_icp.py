@@ -27,6 +27,7 @@ CONVERGED_RAD = 1e-3           # a step below this rotation (~0.06°) and ...
 CONVERGED_M = 3e-4             # ... this translation (0.3 mm) is negligible
 MAX_STEP_RAD = math.radians(10.0)   # largest rotation of one Gauss-Newton step
 NORMAL_STEP_PX = 2             # pixel step of the observed surface normal's finite differences
+DAMPING = 1e-6                 # Levenberg-Marquardt damping, relative to the mean eigenvalue of the normal equations
 NORMAL_MIN_COS = 0.7            # a match whose observed surface normal is further than ~45° from the model normal is dropped
 
 
@@ -132,7 +133,7 @@ def align_points_to_depth(points: torch.Tensor, normals: torch.Tensor, valid: to
         Aw = A * wgt[..., None]
         AtA = Aw.transpose(0, 2, 1) @ A
         Atb = (Aw * r[..., None]).sum(1)
-        damping = 1e-6 * np.trace(AtA, axis1=1, axis2=2) / 6 + 1e-12           # weak directions do not run away
+        damping = DAMPING * np.trace(AtA, axis1=1, axis2=2) / 6 + 1e-12        # weak directions do not run away
         system = AtA + (damping + ~running)[:, None, None] * eye6
         x = np.linalg.solve(system, Atb[..., None])[..., 0] * running[:, None]
         # At most one gate of translation and MAX_STEP_RAD of rotation per step.

@@ -313,11 +313,6 @@ class SparseViewpointSet:
     def label_indices(self, labels: Sequence[str]) -> torch.Tensor:
         return torch.tensor([self._index[label] for label in labels], dtype=torch.long)
 
-    def nearest_views(self, label_idx: torch.Tensor, TCO: torch.Tensor) -> torch.Tensor:
-        """[B] index of the viewpoint nearest to the camera direction of each pose TCO [B, 4, 4]
-        (object frame: −Rᵀ t) for objects ``label_idx`` [B]."""
-        return torch.from_numpy(self._nearest(label_idx.numpy(), TCO.double().numpy()))
-
     def _nearest(self, li: np.ndarray, T: np.ndarray) -> np.ndarray:
         camera = -np.einsum("bji,bj->bi", T[:, :3, :3], T[:, :3, 3])             # −Rᵀ t [B, 3]
         return np.einsum("bvk,bk->bv", self.view_directions[li], camera).argmax(1)
@@ -346,14 +341,14 @@ class SparseViewpointSet:
 @dataclasses.dataclass
 class ViewPoints:
     """Sparse points of B objects at their poses, camera frame: ``points``, ``normals`` [B, P, 3], ``valid``
-    [B, P], ``colors`` [B, P, 3] in [0, 1] (grey where the mesh has none) or None, ``contour_points``, ``contour_directions`` [B, C, 3] (the outward
-    image-plane direction is ``contour_directions[..., :2]`` normalised, near the optical axis),
-    ``contour_valid`` [B, C], ``view`` [B] indices."""
+    [B, P], ``colors`` [B, P, 3] in [0, 1] (grey where the mesh has none), ``contour_points``,
+    ``contour_directions`` [B, C, 3] (the outward image-plane direction is ``contour_directions[..., :2]``
+    normalised, near the optical axis), ``contour_valid`` [B, C], ``view`` [B] indices."""
 
     points: torch.Tensor
     normals: torch.Tensor
     valid: torch.Tensor
-    colors: torch.Tensor | None
+    colors: torch.Tensor
     contour_points: torch.Tensor
     contour_directions: torch.Tensor
     contour_valid: torch.Tensor

@@ -111,8 +111,19 @@ class VerificationSettings:
             counts as a full mismatch.
         min_color: fewer depth-confirmed coloured samples: no colour term.
         dark: image or mesh colours darker than this (mean of r, g, b) carry no chromaticity.
-        outline_lo, outline_hi: outline fraction mapped to factor 0 and 1 (linear between).
-        color_lo, color_hi: colour similarity mapped to factor 0 and 1.
+        weights: the combination (``docs/geometric_model.md``, "Score"): score = sigmoid(intercept +
+            w_depth · ln(max(depth, depth_floor)) + w_coverage · coverage + w_outline · √min(outline / outline_full,
+            1) + w_color · √min(color / color_full, 1) − w_hidden · hidden), fitted by
+            ``scripts/score_distributions.py --fit`` on the cases it lists (logistic regression with
+            non-negative weights, then the intercept moved so that 0.3 lies in the middle of the gap
+            between right and wrong poses).
+        depth_floor: the depth agreement is read as at least this in the combination (no surface at all
+            costs a bounded amount, like any other term).
+        outline_full, color_full: outline and colour terms from which on they count fully (right poses
+            reach them; above, more says nothing more). Below, the square root makes the first part of
+            the way count most: an outline with no edge at all or colours that match nowhere weigh much
+            more than one that is partly confirmed.
+        color_neutral: the colour term of a mesh without colours (or with too few usable samples).
     """
 
     depth_tau: float = 0.01
@@ -125,10 +136,40 @@ class VerificationSettings:
     chroma_mismatch: float = 0.085
     min_color: int = 20
     dark: float = 0.08
-    outline_lo: float = 0.2
-    outline_hi: float = 0.45
-    color_lo: float = 0.15
-    color_hi: float = 0.45
+    weights: tuple[float, float, float, float, float, float] = (-8.11, 2.5, 3.63, 3.16, 2.78, 2.24)
+    depth_floor: float = 0.02
+    outline_full: float = 0.45
+    color_full: float = 0.6
+    color_neutral: float = 0.6
+
+
+WEIGHT_NAMES = ("intercept", "depth", "coverage", "outline", "color", "hidden")
+
+
+def combined_score(depth: np.ndarray, coverage: np.ndarray, outline: np.ndarray, color: np.ndarray,
+                   hidden: np.ndarray, s: "VerificationSettings") -> np.ndarray:
+    """[B] score in [0, 1] of the terms [B] (``color`` NaN: ``color_neutral``): a logistic combination in
+    which a weak term costs a bounded amount and strong others can make up for it (``weights``)."""
+    return 1.0 / (1.0 + np.exp(-(combination_features(depth, coverage, outline, color, hidden, s) @ np.asarray(
+        s.weights[1:]) + s.weights[0])))
+
+
+def combination_features(depth, coverage, outline, color, hidden, s: "VerificationSettings",
+                         saturate: bool = True) -> np.ndarray:
+    """[B, 5] what the combination weighs (the order of ``weights[1:]``): ln depth, coverage, the square
+    roots of outline and colour divided by their ``*_full`` values and (``saturate``) capped at 1, −hidden."""
+    color = np.where(np.isfinite(color), color, s.color_neutral)
+    cap = 1.0 if saturate else np.inf
+    part = lambda x, full: np.sqrt(np.minimum(np.maximum(np.asarray(x, dtype=np.float64), 0) / full, cap))  # noqa: E731
+    return np.stack((np.log(np.maximum(depth, s.depth_floor)), np.asarray(coverage, dtype=np.float64),
+                     part(outline, s.outline_full), part(color, s.color_full), -np.asarray(hidden, dtype=np.float64)), -1)
+
+
+def ranking_key(depth, coverage, outline, color, hidden, s: "VerificationSettings") -> np.ndarray:
+    """[B] the combination's logit without the saturation: what orders poses of one detection (above
+    ``outline_full`` a better outline, above ``color_full`` better colours still tell a right pose from a
+    turned one, although both are confirmed)."""
+    return combination_features(depth, coverage, outline, color, hidden, s, saturate=False) @ np.asarray(s.weights[1:])
 
 
 @dataclasses.dataclass
@@ -136,8 +177,10 @@ class Verification:
     """Per pose [B]: ``depth`` agreement in [0, 1]; ``outline`` fraction of confirmed outline samples with a
     depth jump (``n_contour`` of them); ``color`` similarity in [0, 1] (NaN: no colour term, ``n_color``
     samples); ``coverage`` IoU of the visible surface's box with the detection box (1 without boxes);
-    ``measured`` fraction of the valid surface samples with an observed depth; ``score`` the combined
-    calibrated score in [0, 1]; ``visible`` [B, N] bool surface samples not occluded."""
+    ``measured`` fraction of the valid surface samples with an observed depth; ``hidden`` fraction of the
+    measured samples behind an observed surface inside the box of the visible ones; ``score`` the combined
+    calibrated score in [0, 1]; ``rank`` (:func:`ranking_key`) orders poses of one object; ``visible``
+    [B, N] bool surface samples not occluded."""
 
     depth: torch.Tensor
     outline: torch.Tensor
@@ -146,10 +189,12 @@ class Verification:
     n_color: torch.Tensor
     coverage: torch.Tensor
     measured: torch.Tensor
+    hidden: torch.Tensor
     score: torch.Tensor
+    rank: torch.Tensor
     visible: torch.Tensor
 
-    TERMS = ("depth", "outline", "n_contour", "color", "n_color", "coverage", "measured", "score")
+    TERMS = ("depth", "outline", "n_contour", "color", "n_color", "coverage", "measured", "hidden", "score")
 
     def terms(self, b: int) -> dict:
         """The terms of pose b as plain floats (for logs and plots)."""
@@ -220,8 +265,19 @@ def _color_similarity(points: np.ndarray, colors: np.ndarray | None, has_color: 
     return np.where(n >= s.min_color, mean, np.nan), n
 
 
-def _ramp(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    return np.clip((x - lo) / (hi - lo), 0, 1)
+def _hidden_fraction(u: np.ndarray, v: np.ndarray, measured: np.ndarray, occluded: np.ndarray) -> np.ndarray:
+    """[B] fraction of the measured samples [B, N] that are occluded (observed surface in front of them)
+    inside the box of the measured samples that are not: where a pose's surface is hidden among its own
+    visible points, behind the surface that those points claim as the object's. An occluder covers an
+    object from outside; a wrong mesh sunk into a real object is hidden behind that object itself."""
+    seen = measured & ~occluded
+    big = np.finfo(np.float64).max
+    x1 = np.where(seen, u, big).min(-1, keepdims=True)
+    x2 = np.where(seen, u, -big).max(-1, keepdims=True)
+    y1 = np.where(seen, v, big).min(-1, keepdims=True)
+    y2 = np.where(seen, v, -big).max(-1, keepdims=True)
+    inside = (u >= x1) & (u <= x2) & (v >= y1) & (v <= y2)
+    return (occluded & inside).sum(-1) / np.maximum(measured.sum(-1), 1)
 
 
 def verify(samples: PoseSamples, obs: Frame, boxes: torch.Tensor | None = None,
@@ -234,8 +290,7 @@ def verify(samples: PoseSamples, obs: Frame, boxes: torch.Tensor | None = None,
         settings: :class:`VerificationSettings`.
 
     Returns:
-        :class:`Verification`; ``score`` = depth × coverage × outline factor × colour factor (each factor a
-        linear ramp of its term between the settings' lo and hi; the colour factor is 1 without colours).
+        :class:`Verification`; ``score`` = :func:`combined_score` of its terms.
     """
     s = settings or VerificationSettings()
     dtype = samples.points.dtype
@@ -246,8 +301,11 @@ def verify(samples: PoseSamples, obs: Frame, boxes: torch.Tensor | None = None,
     observed, _ = sample_depth(obs.depth.numpy(), u, v)
     z = np.where(valid, points[..., 2], 0.0)
     agreement = depth_agreement(torch.from_numpy(z), torch.from_numpy(observed), s.depth_tau)
-    agree = valid & (observed > 0) & (np.abs(observed - z) < s.depth_tau)
-    measured = (valid & (observed > 0)).sum(1) / np.maximum(valid.sum(1), 1)
+    seen = valid & (observed > 0)
+    agree = seen & (np.abs(observed - z) < s.depth_tau)
+    occluded = seen & (observed <= z - s.depth_tau)
+    measured = seen.sum(1) / np.maximum(valid.sum(1), 1)
+    hidden = _hidden_fraction(u, v, seen, occluded)
     if boxes is not None:
         # Samples beyond the image border count at the border: an object cut by the border fills the
         # (clipped) box of its whole silhouette, as a detector's amodal box clipped to the image.
@@ -260,10 +318,11 @@ def verify(samples: PoseSamples, obs: Frame, boxes: torch.Tensor | None = None,
                                           samples.contour_valid.numpy(), obs.depth.numpy(), K, s)
     colors = None if samples.colors is None else as64(samples.colors)
     color, n_color = _color_similarity(points, colors, samples.has_color.numpy(), obs.rgb.numpy(), K, agree, s)
-    color_factor = np.where(np.isnan(color), 1.0, _ramp(color, s.color_lo, s.color_hi))
     depth_score = agreement.score.numpy()
-    score = np.clip(depth_score * coverage * _ramp(outline, s.outline_lo, s.outline_hi) * color_factor, 0, 1)
+    score = combined_score(depth_score, coverage, outline, color, hidden, s)
+    rank = ranking_key(depth_score, coverage, outline, color, hidden, s)
     out = lambda x: torch.from_numpy(np.asarray(x, dtype=np.float64)).to(dtype)  # noqa: E731
     return Verification(depth=out(depth_score), outline=out(outline), n_contour=torch.from_numpy(n_contour),
                         color=out(color), n_color=torch.from_numpy(n_color), coverage=out(coverage),
-                        measured=out(measured), score=out(score), visible=agreement.visible)
+                        measured=out(measured), hidden=out(hidden), score=out(score),
+                        rank=out(rank), visible=agreement.visible)
