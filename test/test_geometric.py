@@ -228,22 +228,22 @@ def test_estimate_and_track_are_batched_and_never_render(bundled, monkeypatch):
     ex, est = bundled
     assert est._renderer is None
     observed, aligned, verified = [], [], []
-    original_observe, original_align = geometric.observe_view_points, geometric.align_points_to_depth
+    original_observe, original_align = geometric.score_hypotheses, geometric.align_points_to_depth
     original_verify = geometric.verify
 
     def verify(samples, *args, **kwargs):
         verified.append(samples.points.shape[0])
         return original_verify(samples, *args, **kwargs)
 
-    def observe(vp, depth, K):
-        observed.append(vp.points.shape[0])
-        return original_observe(vp, depth, K)
+    def observe(viewpoints, label_idx, TCO, *args, **kwargs):
+        observed.append(TCO.shape[0])
+        return original_observe(viewpoints, label_idx, TCO, *args, **kwargs)
 
     def align(points, *args, **kwargs):
         aligned.append(points.shape[0])
         return original_align(points, *args, **kwargs)
 
-    monkeypatch.setattr(geometric, "observe_view_points", observe)
+    monkeypatch.setattr(geometric, "score_hypotheses", observe)
     monkeypatch.setattr(geometric, "align_points_to_depth", align)
     monkeypatch.setattr(geometric, "verify", verify)
     objs = ex.frames[0]["objects"]

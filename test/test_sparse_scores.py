@@ -70,3 +70,31 @@ def test_coarse_score_falls_with_the_box(scene):
     shifted = boxes + torch.tensor([40.0, 0.0, 40.0, 0.0])
     right, wrong = coarse_scores(obs, 0.01, boxes), coarse_scores(obs, 0.01, shifted)
     assert (wrong < 0.7 * right).all()
+
+
+def test_compiled_hypothesis_scores_equal_the_torch_reference(scene):
+    """score_hypotheses (one compiled loop, what the estimator runs) against the functions of this module it
+    stands for — nearest viewpoints, depth under the points, depth shift, agreement × box IoU — on hundreds of
+    hypotheses around the true poses, a third of them far off."""
+    from megapose_core.geometric.depth_agreement import depth_shift
+    from megapose_core.geometric.sparse_scores import score_hypotheses
+    from scipy.spatial.transform import Rotation
+    ex, vs, idx, T, boxes = scene
+    rng = np.random.default_rng(0)
+    n = 200
+    TCO = T.repeat(n, 1, 1).clone()
+    spread = np.where(np.arange(len(TCO)) % 3 == 0, 1.0, 0.05)[:, None]          # a third far off, the rest near
+    TCO[:, :3, :3] = torch.from_numpy(Rotation.from_rotvec(rng.normal(0, 1, (len(TCO), 3)) * spread).as_matrix()) @ TCO[:, :3, :3]
+    TCO[:, :3, 3] += torch.from_numpy(rng.normal(0, 0.005, (len(TCO), 3)) * (1 + 4 * spread))
+    label_idx, bx = idx.repeat(n), boxes.repeat(n, 1)
+    tau = torch.full((len(TCO),), 0.012)
+    depth = torch.from_numpy(ex.frame_depth(0).astype(np.float32))
+    K = torch.tensor(ex.K, dtype=torch.float32)
+    obs = observe_view_points(vs.view_points(label_idx, TCO.float()), depth, K)
+    shift = depth_shift(obs.z, obs.observed, window=(2 * tau).clamp_min(0.02))
+    reference = coarse_scores(obs.shifted(shift), tau, bx).double()
+    scores, shifts = score_hypotheses(vs, label_idx, TCO, bx, tau, depth, K, with_shift=True)
+    assert (reference > 0.5).sum() > 50 and (reference < 0.1).sum() > 50       # both kinds are there
+    assert torch.allclose(scores, reference, atol=1e-4) and torch.allclose(shifts, shift.double(), atol=1e-5)
+    plain, _ = score_hypotheses(vs, label_idx, TCO, bx, tau, depth, K, with_shift=False)
+    assert torch.allclose(plain, coarse_scores(obs, tau, bx).double(), atol=1e-4)

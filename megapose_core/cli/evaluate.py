@@ -157,8 +157,10 @@ def _add_run_args(p: argparse.ArgumentParser):
     p.add_argument("--scene", type=int, required=True, help="scene id")
     p.add_argument("--images", default=None, help="comma-separated image ids (default: every target image with an RGB file)")
     p.add_argument("--detections", default="gt",
-                   help="'gt' (boxes from scene_gt_info) or a BOP/CNOS detections JSON "
-                        "([{scene_id, image_id, category_id, bbox [x, y, w, h], score}])")
+                   help="'gt' (boxes from scene_gt_info), a BOP/CNOS detections JSON "
+                        "([{scene_id, image_id, category_id, bbox [x, y, w, h], score}]), or 'none': no detections, the "
+                        "model searches each image for the objects of its targets (their instance counts, as BOP's "
+                        "localisation task; needs --depth and a model that can search: geometric)")
     p.add_argument("--gt-box", default="visib", choices=["visib", "obj"],
                    help="with --detections gt: the modal (visible, what detectors give) or the amodal box")
     p.add_argument("--out", type=Path, required=True, help="folder for results.csv, overlays/ and the scores")
@@ -232,7 +234,10 @@ def cmd_run(args) -> int:
     if not images:
         raise BopDataError(f"no image to run in {rgb_dir}")
     source = "gt"
-    if args.detections != "gt":
+    search = args.detections == "none"
+    if search and not args.depth:
+        raise BopDataError("--detections none searches the images without detections: it needs --depth")
+    if args.detections not in ("gt", "none"):
         path = Path(args.detections)
         if not path.is_file():
             raise BopDataError(f"detections file not found: {path}")
@@ -252,8 +257,13 @@ def cmd_run(args) -> int:
     (out / "overlays").mkdir(parents=True, exist_ok=True)
     rows, skipped, times = [], [], []
     targets_by_image: dict = {}
+    counts_by_image: dict = {}
     for t in dataset.targets:
         targets_by_image.setdefault((t.scene_id, t.im_id), set()).add(t.obj_id)
+        counts_by_image.setdefault((t.scene_id, t.im_id), {})[f"obj_{t.obj_id:06d}"] = t.inst_count
+    if search and not estimator.can_search:
+        raise BopDataError(f"--detections none: model {estimator.model_name!r} cannot search without detections "
+                           "(use --model geometric)")
     gt_files = _gt_boxes(scene_dir)
     from tqdm import tqdm
     for im_id in tqdm(images, desc="images", file=sys.stderr, disable=not sys.stderr.isatty()):
@@ -263,10 +273,19 @@ def cmd_run(args) -> int:
         depth = None
         if args.depth and dataset.depth_path(args.scene, im_id) is not None:
             depth = dataset.load_depth_mm(args.scene, im_id).astype(np.float32) / 1000.0
-        dets = _image_detections(gt_files, args.scene, im_id, source, args.gt_box,
-                                 targets_by_image.get((args.scene, im_id), set()))
         t0 = time.perf_counter()
-        results = estimator.estimate(rgb, K, [Detection(f"obj_{o:06d}", box, sc) for o, box, sc in dets], depth=depth)
+        if search:
+            if depth is None:
+                skipped.append({"im_id": im_id, "obj_id": None, "reason": "no depth image: no search"})
+                continue
+            found = estimator.search(rgb, K, depth, counts_by_image.get((args.scene, im_id), {}))
+            results = found.poses
+            dets = [(int(r.label.split("_")[-1]), r.box, None) for r in results]
+        else:
+            dets = _image_detections(gt_files, args.scene, im_id, source, args.gt_box,
+                                     targets_by_image.get((args.scene, im_id), set()))
+            results = estimator.estimate(rgb, K, [Detection(f"obj_{o:06d}", box, sc) for o, box, sc in dets],
+                                         depth=depth)
         elapsed = time.perf_counter() - t0
         times.append(elapsed)
         good = []

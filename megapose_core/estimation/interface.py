@@ -23,7 +23,7 @@ from ..geometry.boxes import object_points_boxes
 from ..hypotheses import load_so3_grid
 from ..meshes import MeshDatabase
 from .errors import DepthRequired, SearchUnavailable  # noqa: F401 (part of the interface)
-from .results import Detection, PoseEstimate, check_detection
+from .results import Detection, PoseEstimate, SearchResult, check_detection
 
 BOX_POINTS = 2000   # mesh points whose projection gives the box of a pose (the official point count)
 
@@ -43,6 +43,7 @@ class PoseEstimator:
     """
 
     requires_depth: bool = False
+    can_search: bool = False     # finds objects without detections (:meth:`search`)
 
     def __init__(self, mesh_db: MeshDatabase, model_name: str, renderer=None):
         self.mesh_db = mesh_db
@@ -73,6 +74,24 @@ class PoseEstimator:
         """Tracking step: refine each object from its previous pose (label, TCO [4, 4]) on this image and
         score it; one :class:`PoseEstimate` per object, in order, ``box`` the box of the refined pose."""
         raise NotImplementedError
+
+    def search(self, rgb: np.ndarray, K: np.ndarray, depth: np.ndarray,
+               targets: dict[str, int] | None = None, score_threshold: float = 0.3,
+               known: Sequence[tuple[str, np.ndarray]] = ()) -> SearchResult:
+        """Find the objects in one frame without detections (where ``can_search``).
+
+        Args:
+            rgb: [H, W, 3] uint8. K: [3, 3]. depth: [H, W] metres (0, NaN, inf, negative = missing).
+            targets: label -> most instances to find (default: every mesh once).
+            score_threshold: accept a pose at or above this score.
+            known: (label, TCO [4, 4]) of objects already known (tracked): their pixels are explained, and they
+                count against their label's instances.
+
+        Raises:
+            SearchUnavailable: the model cannot search. DepthRequired: no depth.
+        """
+        raise SearchUnavailable(f"model {self.model_name!r} finds objects only from detections: the search without "
+                                "a detector needs depth and the 'geometric' model")
 
     # -- facts ---------------------------------------------------------------------------------------
     @property

@@ -1,6 +1,7 @@
 """The results and inputs every pose estimator shares: a 2D :class:`Detection`, a :class:`PoseEstimate`
-per detection or tracked object, and the checks that turn a bad detection or previous pose into that
-object's ``error`` (so that one bad input never costs the others)."""
+per detection or tracked object, what an object search without detections returns (:class:`Proposal`,
+:class:`SearchResult`), and the checks that turn a bad detection or previous pose into that object's
+``error`` (so that one bad input never costs the others)."""
 from __future__ import annotations
 
 import dataclasses
@@ -51,6 +52,30 @@ class PoseEstimate:
     def ok(self) -> bool:
         return self.error is None
 
+
+
+@dataclasses.dataclass
+class Proposal:
+    """A (region, mesh) pair an object search tried: ``box`` (x1, y1, x2, y2) pixels, ``label``, ``score``
+    (its verification score: the screening one, or the full estimate's where it had one), ``accepted``."""
+
+    box: tuple[float, float, float, float]
+    label: str
+    score: float
+    accepted: bool = False
+
+
+@dataclasses.dataclass
+class SearchResult:
+    """What an object search found in one frame: ``poses`` the accepted :class:`PoseEstimate` (score ≥ the
+    threshold, best first, ``box`` the region's), ``proposals`` every pair tried, ``timings`` seconds per
+    stage (``total`` included), ``n_regions`` and ``n_pairs`` how much was tried."""
+
+    poses: list[PoseEstimate]
+    proposals: list[Proposal]
+    timings: dict
+    n_regions: int = 0
+    n_pairs: int = 0
 
 
 def check_detection(det: Detection, hw: tuple[int, int], mesh_db: MeshDatabase) -> str | None:

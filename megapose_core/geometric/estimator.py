@@ -10,7 +10,7 @@ Full estimate (every detection of an image in one batch):
 
 1. **Hypotheses** (:mod:`.placement`): every rotation of the SO(3) grid (72 / 576 / 4608) placed in the
    box and at the depth observed there.
-2. **Coarse score** (:func:`.sparse_scores.coarse_scores`): the sparse points of each hypothesis are
+2. **Coarse score** (:func:`.sparse_scores.score_hypotheses`): the sparse points of each hypothesis are
    projected into the depth image; a per-hypothesis depth shift (robust median of observed − point
    depth) corrects its distance; the score is the agreement of point and observed depth
    (:mod:`.depth_agreement`: agree for, in front of free space against, occluded neither) times the IoU
@@ -40,22 +40,22 @@ import numpy as np
 import torch
 
 from ..estimation.interface import BOX_POINTS, DepthRequired, PoseEstimator
-from ..estimation.results import Detection, PoseEstimate, check_previous_poses
+from ..estimation.results import Detection, PoseEstimate, SearchResult, check_previous_poses
 from ..geometry.boxes import camera_points_boxes, clip_boxes
 from ..geometry.camera import check_K
 from ..geometry.depth import valid_pixels_in_box
 from ..geometry.transforms import normalize_T
 from ..hypotheses import DEFAULT_SO3_GRID_SIZE
 from ..meshes import MeshDatabase
-from .depth_agreement import depth_shift
 from .placement import place_hypotheses
 from .pose_samples import samples_from_view_points
 from .sparse_icp import align_points_to_depth
-from .sparse_scores import coarse_scores, observe_view_points
+from .sparse_scores import score_hypotheses
 from .sparse_viewpoints import SparseViewpointSet, ViewPoints, ViewpointSettings
 from .verification import Frame, Verification, VerificationSettings, frame_of, verify
 
 MODEL_NAME = "geometric"
+PLACEMENT_POINTS = 500    # of the mesh's sample points, placing the hypotheses (extent, front depth, box)
 
 
 @dataclasses.dataclass
@@ -102,6 +102,7 @@ class GeometricPoseEstimator(PoseEstimator):
     """
 
     requires_depth = True
+    can_search = True
 
     def __init__(self, mesh_db: MeshDatabase, settings: GeometricSettings | None = None, renderer=None,
                  model_name: str = MODEL_NAME):
@@ -112,6 +113,7 @@ class GeometricPoseEstimator(PoseEstimator):
                                                         self.settings.viewpoints, self.settings.viewpoint_cache_dir)
         self.viewpoint_load_s = time.perf_counter() - t
         self.verification_settings = VerificationSettings(depth_tau=self.settings.score_tau)
+        self.search_settings = None        # megapose_core.geometric.search.SearchSettings; None: the defaults
         self._diagonals = {label: float(np.linalg.norm(mesh_db[label].extents)) for label in mesh_db.labels}
 
     @classmethod
@@ -162,9 +164,8 @@ class GeometricPoseEstimator(PoseEstimator):
                 depth_t: torch.Tensor, K_t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Scores [N] and depth-corrected poses [N, 4, 4] of hypotheses TCO [N, 4, 4] of objects
         ``label_idx`` [N] for detection boxes [N, 4] (clipped to the image), coarse bands ``tau`` [N]."""
-        obs = observe_view_points(self.viewpoints.view_points(label_idx, TCO), depth_t, K_t)
-        shift = depth_shift(obs.z, obs.observed, window=(2 * tau).clamp_min(0.02))
-        scores = coarse_scores(obs.shifted(shift), tau, boxes)
+        scores, shift = score_hypotheses(self.viewpoints, label_idx, TCO, boxes, tau, depth_t, K_t, with_shift=True)
+        shift = shift.to(TCO.dtype)
         TCO = TCO.clone()
         z = TCO[:, 2, 3]
         TCO[:, :3, 3] *= ((z + shift).clamp_min(0.05) / z)[:, None]
@@ -187,8 +188,8 @@ class GeometricPoseEstimator(PoseEstimator):
     def _estimate_scores(self, label_idx: torch.Tensor, TCO: torch.Tensor, boxes: torch.Tensor,
                          depth_t: torch.Tensor, K_t: torch.Tensor) -> torch.Tensor:
         """[B] score of refined estimates: the coarse score's rule at the final band ``score_tau``."""
-        obs = observe_view_points(self.viewpoints.view_points(label_idx, TCO.float()), depth_t, K_t)
-        return coarse_scores(obs, self.settings.score_tau, boxes)
+        return score_hypotheses(self.viewpoints, label_idx, TCO.float(), boxes, self.settings.score_tau, depth_t, K_t,
+                                with_shift=False)[0]
 
     def _verify(self, label_idx: torch.Tensor, TCO: torch.Tensor, frame: Frame,
                 boxes: torch.Tensor | None) -> tuple[ViewPoints, Verification]:
@@ -202,13 +203,15 @@ class GeometricPoseEstimator(PoseEstimator):
     # -- the two entry points -----------------------------------------------------------------------
     def estimate(self, rgb: np.ndarray, K: np.ndarray, detections: Iterable[Detection | tuple],
                  depth: np.ndarray | None = None, n_refiner_iterations: int | None = None,
-                 n_pose_hypotheses: int | None = None) -> list[PoseEstimate]:
+                 n_pose_hypotheses: int | None = None, settings: GeometricSettings | None = None) -> list[PoseEstimate]:
         """Full estimate of every detection of one image, all detections in one batch (module docstring).
 
         Args:
             rgb: [H, W, 3] uint8 (its colours feed the score's colour term). K: [3, 3]. depth: [H, W]
                 metres (0 / NaN = missing), required. detections: :class:`Detection` or (label, box[, score]) tuples.
             n_refiner_iterations: ICP rounds (default ``settings.n_refiner_iterations``).
+            settings: this call's :class:`GeometricSettings` (default the estimator's; the search screens
+                its candidates with a cheaper grid).
 
         Returns:
             one :class:`PoseEstimate` per detection; ``score`` = the verification score of the kept pose
@@ -218,7 +221,7 @@ class GeometricPoseEstimator(PoseEstimator):
         Raises:
             DepthRequired: no depth. ValueError: bad image, K or depth size.
         """
-        s = self.settings
+        s = settings or self.settings
         t0 = time.perf_counter()
         depth, K = self._inputs(rgb, K, depth)
         n_rounds = s.n_refiner_iterations if n_refiner_iterations is None else int(n_refiner_iterations)
@@ -243,7 +246,7 @@ class GeometricPoseEstimator(PoseEstimator):
 
         # Coarse: every grid rotation of every detection, scored from its sparse points in one pass.
         t = time.perf_counter()
-        points = self.mesh_db.sample_points(labels, BOX_POINTS)                                          # [D, N, 3]
+        points = self.mesh_db.sample_points(labels, BOX_POINTS)[:, :PLACEMENT_POINTS]                    # [D, N, 3]
         TCO = torch.stack([place_hypotheses(grid, points[j], dets[i].box, depth, K, s.min_box_depth_pixels)
                            for j, i in enumerate(keep)])                                                # [D, M, 4, 4]
         tau = self._coarse_bands(labels)                                                                # [D]
@@ -304,6 +307,14 @@ class GeometricPoseEstimator(PoseEstimator):
             r.coarse_score = float(scores[j, top[j, best[j]]])
             r.timings = {"coarse": t_coarse, "refiner": t_refine, "scoring": t_scoring, "total": total}
         return results
+
+    def search(self, rgb: np.ndarray, K: np.ndarray, depth: np.ndarray, targets: dict[str, int] | None = None,
+               score_threshold: float = 0.3, known: Sequence[tuple[str, np.ndarray]] = ()) -> SearchResult:
+        """Find the objects of ``targets`` in one frame without detections (:mod:`.search`; the interface's
+        arguments)."""
+        from .search import search_objects
+        depth, K = self._inputs(rgb, K, depth)
+        return search_objects(self, rgb, K, depth, targets, score_threshold, known, self.search_settings)
 
     def track(self, rgb: np.ndarray, K: np.ndarray, previous: Iterable[tuple[str, np.ndarray]],
               depth: np.ndarray | None = None, n_refiner_iterations: int = 1) -> list[PoseEstimate]:

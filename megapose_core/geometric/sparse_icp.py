@@ -7,7 +7,8 @@ as in KinectFusion), so no KD-tree is built and no normals are estimated from no
 iteration projects the moved points, reads the observed depth under them, keeps the pairs whose depth gap
 is inside a gate shrinking over the iterations (occluders in front and background behind fall out), and
 takes one Gauss-Newton step of the Huber-weighted point-to-plane error per object: all objects in one set
-of batched array operations. Written here because no library does batched point-to-plane ICP
+of the compiled loop of :func:`.kernels.align_points` (a few hundred points per object: numpy's per-call
+cost, not the arithmetic, is what a batch of small arrays spends its time on). Written here because no library does batched point-to-plane ICP
 against a depth image with per-object gates (Open3D registers one point cloud pair at a time).
 """
 from __future__ import annotations
@@ -18,8 +19,7 @@ import math
 import numpy as np
 import torch
 
-from ..geometry.depth import depth_under_points
-from ..geometry.transforms import twist_to_T
+from . import kernels
 
 MIN_MATCHES = 30
 MIN_ITERATIONS = 3             # before a negligible step may end an object's iterations
@@ -29,38 +29,6 @@ MAX_STEP_RAD = math.radians(10.0)   # largest rotation of one Gauss-Newton step
 NORMAL_STEP_PX = 2             # pixel step of the observed surface normal's finite differences
 DAMPING = 1e-6                 # Levenberg-Marquardt damping, relative to the mean eigenvalue of the normal equations
 NORMAL_MIN_COS = 0.7            # a match whose observed surface normal is further than ~45° from the model normal is dropped
-
-
-def _observed_normal_agrees(u: np.ndarray, v: np.ndarray, o: np.ndarray, n: np.ndarray, depth: np.ndarray,
-                            K: np.ndarray) -> np.ndarray:
-    """[B, N] bool: the observed surface at pixels (u, v) [B, N] (depth ``o``), its normal from the depth
-    NORMAL_STEP_PX to the right and below, faces like the model normal ``n`` [B, N, 3] (cosine ≥
-    NORMAL_MIN_COS); True where the neighbours have no depth (no evidence against).
-
-    Written out per component (no stacked [B, N, 3] arrays): this runs at every ICP iteration."""
-    H, W = depth.shape
-    s = NORMAL_STEP_PX
-    ur, vd = np.minimum(u + s, W - 1), np.minimum(v + s, H - 1)
-    o_r, o_d = depth[v, ur].astype(np.float64), depth[vd, u].astype(np.float64)
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    x, y = (u - cx) / fx, (v - cy) / fy
-    # a = (point below) − (point), b = (point to the right) − (point); m = a × b faces the camera.
-    ax, ay, az = x * (o_d - o), ((vd - cy) * o_d - (v - cy) * o) / fy, o_d - o
-    bx, by, bz = ((ur - cx) * o_r - (u - cx) * o) / fx, y * (o_r - o), o_r - o
-    mx, my, mz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
-    dot = mx * n[..., 0] + my * n[..., 1] + mz * n[..., 2]
-    norm2 = mx * mx + my * my + mz * mz
-    known = (o_r > 0) & (o_d > 0) & (norm2 > 0)        # depth readers have set invalid values to 0 or NaN
-    known &= np.isfinite(norm2)
-    agrees = (dot > 0) & (dot * dot >= (NORMAL_MIN_COS * NORMAL_MIN_COS) * norm2)
-    return ~known | agrees
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a × b over the last axis of [..., 3] arrays (np.cross costs more in axis handling than in work)."""
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), -1)
 
 
 @dataclasses.dataclass
@@ -93,58 +61,21 @@ def align_points_to_depth(points: torch.Tensor, normals: torch.Tensor, valid: to
     """
     assert points.shape[-1] == 3 and normals.shape == points.shape and valid.shape == points.shape[:2], \
         f"points / normals must be [B, P, 3] and valid [B, P], got {points.shape}, {normals.shape}, {valid.shape}"
-    # numpy: for a few thousand points the per-operation cost of torch would dominate.
-    p0, n0 = points.double().numpy(), normals.double().numpy()
-    use = valid.numpy()
-    depth_np, K_np = depth.numpy(), K.double().numpy()
+    p0 = np.ascontiguousarray(points.numpy(), dtype=np.float64)
+    n0 = np.ascontiguousarray(normals.numpy(), dtype=np.float64)
     B = p0.shape[0]
     start = np.broadcast_to(np.asarray(gate_start.numpy() if torch.is_tensor(gate_start) else gate_start,
                                        dtype=np.float64), (B,))
     end = max(float(gate_end), 1e-4)
     steps = max(1, int(n_iterations))
     frac = np.linspace(0, 1, steps) if steps > 1 else np.zeros(1)
-    gates = start[None] * (end / start)[None] ** frac[:, None]                 # [iterations, B]
-    T = np.tile(np.eye(4), (B, 1, 1))
-    running = np.ones(B, bool)
+    gates = np.ascontiguousarray(start[None] * (end / start)[None] ** frac[:, None])        # [iterations, B]
+    T = np.zeros((B, 4, 4))
     n_matches = np.zeros(B, np.int64)
-    fx, fy, cx, cy = K_np[0, 0], K_np[1, 1], K_np[0, 2], K_np[1, 2]
-    eye6 = np.eye(6)
-    it = 0
-    for it in range(1, steps + 1):
-        gate = gates[it - 1]
-        R, t = T[:, :3, :3], T[:, :3, 3]
-        p = p0 @ R.transpose(0, 2, 1) + t[:, None]
-        n = n0 @ R.transpose(0, 2, 1)
-        o, u, v, _ = depth_under_points(p, depth_np, K_np)
-        match = use & (o > 0) & (np.abs(o - p[..., 2]) < gate[:, None])
-        match &= _observed_normal_agrees(u, v, o, n, depth_np, K_np)
-        counts = match.sum(1)
-        n_matches = np.where(running, counts, n_matches)
-        running &= counts >= MIN_MATCHES
-        if not running.any():
-            break
-        q = np.stack(((u - cx) * o / fx, (v - cy) * o / fy, o), -1)
-        r = ((q - p) * n).sum(-1)
-        delta = (gate / 3 if huber is None else np.full_like(gate, huber))[:, None]
-        wgt = np.where(np.abs(r) <= delta, 1.0, delta / np.maximum(np.abs(r), 1e-12)) * match
-        # Rotation about the matched points' centroid: well conditioned, unlike about the camera centre.
-        c = (p * match[..., None]).sum(1) / np.maximum(counts, 1)[:, None]
-        A = np.concatenate((_cross(p - c[:, None], n), n), -1)                   # [B, P, 6]
-        Aw = A * wgt[..., None]
-        AtA = Aw.transpose(0, 2, 1) @ A
-        Atb = (Aw * r[..., None]).sum(1)
-        damping = DAMPING * np.trace(AtA, axis1=1, axis2=2) / 6 + 1e-12        # weak directions do not run away
-        system = AtA + (damping + ~running)[:, None, None] * eye6
-        x = np.linalg.solve(system, Atb[..., None])[..., 0] * running[:, None]
-        # At most one gate of translation and MAX_STEP_RAD of rotation per step.
-        rot, move = np.sqrt((x[:, :3] ** 2).sum(1)), np.sqrt((x[:, 3:] ** 2).sum(1))
-        scale = np.minimum(1.0, np.minimum(gate / np.maximum(move, 1e-12), MAX_STEP_RAD / np.maximum(rot, 1e-12)))
-        x, rot, move = x * scale[:, None], rot * scale, move * scale
-        step = twist_to_T(x)
-        step[:, :3, 3] += c - (step[:, :3, :3] @ c[:, :, None])[:, :, 0]
-        T = step @ T
-        if it >= MIN_ITERATIONS:
-            running &= ~((rot < CONVERGED_RAD) & (move < CONVERGED_M))
-            if not running.any():
-                break
-    return BatchedAlignResult(T=torch.from_numpy(T), n_matches=torch.from_numpy(n_matches), iterations=it)
+    last = np.zeros(B, np.int64)
+    kernels.align_points(p0, n0, np.ascontiguousarray(valid.numpy()), np.ascontiguousarray(depth.numpy(), dtype=np.float32),
+                         np.ascontiguousarray(K.double().numpy().reshape(3, 3)), gates,
+                         -1.0 if huber is None else float(huber), MIN_MATCHES, MIN_ITERATIONS, CONVERGED_RAD,
+                         CONVERGED_M, MAX_STEP_RAD, NORMAL_STEP_PX, NORMAL_MIN_COS, DAMPING, T, n_matches, last)
+    return BatchedAlignResult(T=torch.from_numpy(T), n_matches=torch.from_numpy(n_matches),
+                              iterations=int(last.max()) if B else 0)

@@ -18,7 +18,8 @@ import torch
 
 from ..geometry.boxes import box_iou, masked_boxes
 from ..geometry.depth import depth_under_points
-from .depth_agreement import depth_agreement
+from . import kernels
+from .depth_agreement import MIN_SAMPLES, depth_agreement
 from .sparse_viewpoints import ViewPoints
 
 
@@ -100,3 +101,23 @@ def coarse_scores(obs: ObservedViewPoints, tau: torch.Tensor | float, boxes: tor
     agreement = depth_agreement(obs.z, obs.observed, tau)
     iou = box_iou(visible_boxes(obs, tau).numpy(), torch.as_tensor(boxes).double().numpy())
     return agreement.score * torch.from_numpy(iou).to(agreement.score.dtype)
+
+
+def score_hypotheses(viewpoints, label_idx: torch.Tensor, TCO: torch.Tensor, boxes: torch.Tensor,
+                     tau: torch.Tensor | float, depth: torch.Tensor, K: torch.Tensor, with_shift: bool
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(scores [N], depth shifts [N] metres) of hypotheses TCO [N, 4, 4] of objects ``label_idx`` [N] of the
+    :class:`~.sparse_viewpoints.SparseViewpointSet` ``viewpoints``: :func:`coarse_scores` of their nearest
+    viewpoint's points (after :func:`.depth_agreement.depth_shift` with ``with_shift``; else shifts are 0),
+    in one compiled loop (:func:`.kernels.coarse_scores`; this module's torch functions are its reference)."""
+    N = TCO.shape[0]
+    scores, shifts = np.zeros(N), np.zeros(N)
+    tau = np.broadcast_to(np.asarray(tau.numpy() if torch.is_tensor(tau) else tau, dtype=np.float64), (N,))
+    boxes = np.broadcast_to(np.asarray(boxes.numpy() if torch.is_tensor(boxes) else boxes, dtype=np.float64), (N, 4))
+    kernels.coarse_scores(viewpoints.view_directions, viewpoints.points, viewpoints.point_valid,
+                          viewpoints.contour_points, viewpoints.contour_valid, label_idx.numpy().astype(np.int64),
+                          np.ascontiguousarray(TCO.double().numpy()), np.ascontiguousarray(boxes),
+                          np.ascontiguousarray(tau), np.ascontiguousarray(depth.numpy(), dtype=np.float32),
+                          np.ascontiguousarray(K.double().numpy().reshape(3, 3)), bool(with_shift), MIN_SAMPLES,
+                          scores, shifts)
+    return torch.from_numpy(scores), torch.from_numpy(shifts)
