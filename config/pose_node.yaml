@@ -2,8 +2,8 @@
 # Use: pose_node --ros-args --params-file <this file>   (or the launch file's params_file argument).
 # Installed to share/megapose_ros/config/. '/**' applies to the node whatever its name or namespace.
 # Live (ros2 param set while running): mode, n_refiner_iterations, track_refiner_iterations,
-# score_threshold, lost_after_frames, low_score_frames, max_new_objects_per_frame, publish_overlay,
-# publish_tf. The others are read at start.
+# score_threshold, lost_after_frames, low_score_frames, max_new_objects_per_frame, search_period_s,
+# publish_overlay, publish_tf. The others are read at start.
 /**:
   ros__parameters:
     # Folder of object meshes: <label>.ply|obj|... or <label>/<one mesh file> (required).
@@ -78,6 +78,15 @@
     skip_stale_frames: true
     # Also subscribe to depth (16UC1 mm or 32FC1 m) and give it to the estimator.
     use_depth: false
+    # Where the objects to estimate come from: topic (a detector's Detection2DArray on `detections`) |
+    # depth (no detector: the model finds its meshes in the depth image itself, publishes what it tried on
+    # ~/proposals; needs use_depth and the geometric model).
+    detections_source: "topic"
+    # detections_source depth, mode track: the search for new objects runs again in the background this
+    # often (and at once when a track is lost), while the objects found are tracked. Live.
+    search_period_s: 2.0
+    # detections_source depth: at most this many objects of each label are looked for.
+    max_instances: 1
     # Only these labels are estimated (empty or unset = all).
     # labels: ["obj_000005", "obj_000008"]   (unset = every mesh of meshes_dir)
     # Detector class id -> mesh label: an inline YAML map ({"5": obj_000005, "cup": mug}) or the path of a

@@ -34,6 +34,8 @@ PARAMETER_ARGUMENTS = {
     "meshes_dir": "Folder of object meshes (<label>.ply or <label>/<mesh>).",
     "device": "Torch device: cpu | cuda | cuda:N.",
     "use_depth": "true: also subscribe to depth (needed by model geometric).",
+    "detections_source": "topic (a detector on `detections`) | depth (no detector: the node finds the objects).",
+    "mode": "estimate | track.",
     # A file path here: launch_ros may read an inline map given as an argument as YAML (untested here, no
     # launch_ros on PyPI); an inline map belongs in params_file.
     "label_map": "Path of a YAML file mapping detector class ids to mesh labels (one 'id: label' per line).",

@@ -246,6 +246,7 @@ class FrameResult:
     poses: list = field(default_factory=list)
     received_ns: int = 0
     received_monotonic: float = 0.0
+    proposals: Any = None        # the Detection2DArray of ~/proposals (detections_source depth)
 
     @property
     def objects(self) -> list[dict]:
@@ -303,6 +304,8 @@ class PoseNodeClient:
         domain_id: the ROS domain of the node (loopback discovery is forced in this process's environment).
         reliable: publish with reliable QoS (the node then needs reliable_qos:=true); else best effort.
         use_depth: also publish depth. overlay: also subscribe to the node's ~/overlay.
+        detections: publish detections (False for a node with detections_source depth, which has no such
+            input); the node's ~/proposals are collected either way.
         namespace: of this client's node and of the pose node (its inputs and outputs are then
             /<namespace>/image, ..., /<namespace>/megapose/poses, ...; "" for none).
         local_transport: use the shared-memory Fast DDS profile (`configure_this_process`); it only takes
@@ -312,7 +315,8 @@ class PoseNodeClient:
     PUBLISH_ORDER = ("detections", "camera_info", "depth", "image")
 
     def __init__(self, domain_id: int, reliable: bool = True, use_depth: bool = False, overlay: bool = False,
-                 name: str = "megapose_client", namespace: str = "", local_transport: bool = True):
+                 name: str = "megapose_client", namespace: str = "", local_transport: bool = True,
+                 detections: bool = True):
         configure_this_process(local_transport)
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
@@ -340,11 +344,12 @@ class PoseNodeClient:
             qos = (QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE) if reliable
                    else qos_profile_sensor_data)
             types = {"image": Image, "camera_info": CameraInfo, "detections": Detection2DArray, "depth": Image}
-            streams = ["image", "camera_info", "detections"] + (["depth"] if use_depth else [])
+            streams = ["image", "camera_info"] + (["detections"] if detections else []) + (["depth"] if use_depth else [])
             self.publishers = {s: self.node.create_publisher(types[s], s, qos) for s in streams}
             target = self.pose_node_name
             self.node.create_subscription(Detection3DArray, f"{target}/detections", self._on_det3d, 100)
             self.node.create_subscription(PoseStamped, f"{target}/poses", self._on_pose, 200)
+            self.node.create_subscription(Detection2DArray, f"{target}/proposals", self._on_proposals, 10)
             self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
             if overlay:
                 self.node.create_subscription(Image, f"{target}/overlay", self._on_overlay, qos_profile_sensor_data)
@@ -380,6 +385,11 @@ class PoseNodeClient:
     def _on_pose(self, msg) -> None:
         with self._cond:
             self._frame(msg.header.stamp).poses.append(msg)
+            self._cond.notify_all()
+
+    def _on_proposals(self, msg) -> None:
+        with self._cond:
+            self._frame(msg.header.stamp).proposals = msg
             self._cond.notify_all()
 
     def _on_overlay(self, msg) -> None:

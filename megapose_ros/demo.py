@@ -49,6 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-overlays", action="store_true", help="do not write the overlay images")
     p.add_argument("--depth", action="store_true",
                    help="also send the example's depth images (always on for 'geometric')")
+    p.add_argument("--no-detector", action="store_true",
+                   help="send no detections: the node finds the objects in the depth image itself "
+                        "(detections_source depth; the geometric model)")
     p.add_argument("--json", action="store_true",
                    help="print the summary as one JSON object on the last line (median_err_mm, median_err_deg, "
                         "track_hz, first_frame_s, ...)")
@@ -123,6 +126,10 @@ def run(args) -> int:
     model, notice = (args.model, None) if own_runs else resolve_model(args.model)
     if notice:
         print(notice, flush=True)
+    if args.no_detector and model != "geometric":
+        print("--no-detector: the node finds the objects with the geometric model (--model geometric or default)",
+              file=sys.stderr)
+        return 2
     use_depth = bool(args.depth or model == "geometric")
     domain = args.domain_id if args.domain_id is not None else random.randint(100, 199)
     params = {"meshes_dir": str(ex.meshes_dir), "mesh_units": "mm", "mode": "track", "model": model,
@@ -132,7 +139,8 @@ def run(args) -> int:
               "num_threads": args.num_threads, "reliable_qos": True, "diagnostics_period_s": 0.5,
               "use_depth": use_depth,
               # every object of frame 0 at once: the demo waits for each frame's poses before the next
-              "max_new_objects_per_frame": 0}
+              "max_new_objects_per_frame": 0,
+              "detections_source": "depth" if args.no_detector else "topic"}
     if model.startswith("random"):  # random weights give meaningless scores: keep the tracks instead of re-estimating
         params.update(score_threshold=0.0, reinit_iou_threshold=0.0)
     print(f"megapose-demo: {n_frames} frames of the bundled example, objects {', '.join(labels)}, "
@@ -143,7 +151,8 @@ def run(args) -> int:
     t_first = t_track_start = t_end = None
     diag: dict = {}
     try:
-        client = PoseNodeClient(domain, reliable=True, use_depth=use_depth, name="megapose_demo_player")
+        client = PoseNodeClient(domain, reliable=True, use_depth=use_depth, name="megapose_demo_player",
+                                detections=not args.no_detector)
         try:
             state = client.wait_ready(args.timeout_s)
             if state != "ready":
@@ -155,14 +164,25 @@ def run(args) -> int:
                 rgbs[i] = rgb
                 boxes = [(o["label"], tuple(float(v) for v in o["bbox_obj"]), 1.0)
                          for o in ex.frames[i]["objects"] if o["label"] in labels]
+                if args.no_detector:
+                    boxes = None
                 if i == 0:
-                    print(f"frame  0: full estimate of {len(boxes)} object(s), {args.so3_grid_size} coarse "
-                          "hypotheses each (the slow step; the later frames are tracked)...", flush=True)
+                    print("frame  0: " + ("no detections: the node searches the depth image for the meshes"
+                                          if args.no_detector else
+                                          f"full estimate of {len(boxes)} object(s), {args.so3_grid_size} coarse "
+                                          "hypotheses each") + " (the slow step; the later frames are tracked)...",
+                          flush=True)
                 t_send = time.monotonic()
                 stamp = time.time_ns()
                 client.publish_frame(stamp, rgb, ex.K, boxes, depth=ex.frame_depth(i) if use_depth else None,
                                      frame_id="camera_optical")
                 result = client.wait_frame(stamp, args.timeout_s)
+                if args.no_detector and i == 0:
+                    # Frame 0 goes to the node's background search: wait for it, then send frame 0 again.
+                    client.wait_diagnostics(lambda v: int(v.get("search_runs", 0)) >= 1, args.timeout_s)
+                    stamp = time.time_ns()
+                    client.publish_frame(stamp, rgb, ex.K, None, depth=ex.frame_depth(i), frame_id="camera_optical")
+                    result = client.wait_frame(stamp, args.timeout_s)
                 now = time.monotonic()
                 if i == 0:
                     t_first = now - t_send

@@ -43,6 +43,7 @@ class NodeStatus:
         self.state = "starting"   # starting | unconfigured | loading | ready | failed
         self.throttle = KeyedThrottle(warn_throttle_s)
         self._warn = warn
+        self._unmatched_seen: Counter = Counter()   # sync.stats.unmatched already reported
 
     # -- problems ---------------------------------------------------------------------------------------
     def problem(self, kind: str, text: str, warn: bool = True) -> None:
@@ -53,6 +54,18 @@ class NodeStatus:
         if warn and self.throttle.allow(kind):
             n = self.throttle.take_suppressed(kind)
             self._warn(f"{kind}: {text}" + (f" ({n} similar since the last warning)" if n else ""))
+
+    def report_unmatched(self, stats, tolerance_s: float) -> None:
+        """Name the stream whose stamps match no image (the sync's ``stats.unmatched`` grew):
+        problems_<stream>_stamp."""
+        for stream, n in list(stats.unmatched.items()):
+            if n > self._unmatched_seen[stream]:
+                self._unmatched_seen[stream] = n
+                offset = stats.nearest_offset_s.get(stream)
+                self.problem(f"{stream}_stamp", (
+                    f"images dropped: no {stream} message stamped within sync_tolerance_s ({tolerance_s} s) of them ("
+                    + (f"nearest {stream} stamp {offset:+.3f} s off" if offset is not None else f"no {stream} queued")
+                    + f"); the {stream} stream must carry the stamp of the image it belongs to"))
 
     # -- frames -----------------------------------------------------------------------------------------
     def image_arrived(self, stamp_ns: int) -> None:

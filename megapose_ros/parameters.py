@@ -111,6 +111,17 @@ PARAMETERS: dict[str, NodeParameter] = {
                                        "newest frame."),
     "use_depth": NodeParameter(False, "Also subscribe to depth (16UC1 mm or 32FC1 m) and give it to the "
                                "estimator."),
+    "detections_source": NodeParameter("topic", "Where the objects to estimate come from: topic (a detector's "
+                                       "Detection2DArray on `detections`) | depth (no detector: the model finds its "
+                                       "meshes in the depth image itself, publishes what it tried on ~/proposals; "
+                                       "needs use_depth and the geometric model).", _one_of("topic", "depth"),
+                                       "must be topic or depth"),
+    "search_period_s": NodeParameter(2.0, "detections_source depth, mode track: the search for new objects runs "
+                                     "again in the background this often (and at once when a track is lost), "
+                                     "while the objects found are tracked. Live.", lambda v: v > 0, "must be > 0",
+                                     live=True),
+    "max_instances": NodeParameter(1, "detections_source depth: at most this many objects of each label are "
+                                   "looked for.", _at_least(1), "must be >= 1"),
     "labels": NodeParameter(STRING_ARRAY, "Only these labels are estimated (empty or unset = all)."),
     "label_map": NodeParameter("", "Detector class id -> mesh label: an inline YAML map ({\"5\": obj_000005, "
                                "\"cup\": mug}) or the path of a YAML file holding one; ids it does not name are "
@@ -191,6 +202,9 @@ def checked_config(values: dict[str, Any]) -> dict[str, Any]:
         cfg["label_map_parsed"] = parse_label_map(cfg["label_map"])
     except ValueError as e:
         errors.append(str(e))
+    if cfg["detections_source"] == "depth" and not cfg["use_depth"]:
+        errors.append("detections_source depth finds the objects in the depth image: set use_depth:=true (and "
+                      "remap depth to the depth stream registered to the colour image)")
     from megapose_core.estimators import resolve_model
     try:
         cfg["model_choice"] = resolve_model(cfg["model"], cfg["use_depth"], cfg["coarse_run_dir"],

@@ -75,11 +75,13 @@ class PoseNode(ManagedPoseNode):
         self.status = NodeStatus(self.cfg["warn_throttle_s"], self.get_logger().warning)
         self.status.model_name = self.cfg["model_choice"].name
         self._converter = FrameConverter(self.cfg, self._problem, self.get_logger().warning)
-        self._unmatched_seen: dict[str, int] = {}   # sync.stats.unmatched already reported
 
         # Inputs: sync -> one-slot mailbox -> worker.
-        streams = ["image", "camera_info", "detections"] + (["depth"] if self.cfg["use_depth"] else [])
-        self._detections_optional = self.cfg["mode"] == "track" and self.cfg["track_without_detections"]
+        self._search_mode = self.cfg["detections_source"] == "depth"     # no detector: the model searches
+        streams = (["image", "camera_info"] + ([] if self._search_mode else ["detections"])
+                   + (["depth"] if self.cfg["use_depth"] else []))
+        self._detections_optional = (self.cfg["mode"] == "track" and self.cfg["track_without_detections"]
+                                     and not self._search_mode)
         wall = self.cfg["detections_wall_timeout_s"]
         self._sync = ApproximateTimeSync(streams, self.cfg["sync_tolerance_s"], self.cfg["sync_queue_size"],
                                          optional=["detections"] if self._detections_optional else [],
@@ -114,6 +116,8 @@ class PoseNode(ManagedPoseNode):
         self._loaded = threading.Event()
         self._heap_trimmer = HeapTrimmer(HEAP_TRIM_PERIOD_S)
         self._tracker = None
+        self._search = None      # megapose_ros.background_search.BackgroundSearch (detections_source depth)
+        self._search_targets: dict[str, int] = {}
         self._worker: threading.Thread | None = None
         if self.cfg["autostart"]:
             self.start_autostart()
@@ -150,6 +154,8 @@ class PoseNode(ManagedPoseNode):
             tracker = self._tracker
             if tracker is not None and hasattr(tracker, p.name):
                 setattr(tracker, p.name, type(getattr(tracker, p.name))(p.value))
+            if p.name == "search_period_s" and self._search is not None:
+                self._search.period_s = float(p.value)
             self.get_logger().info(f"parameter {p.name} = {p.value!r}")
         return SetParametersResult(successful=True)
 
@@ -167,23 +173,10 @@ class PoseNode(ManagedPoseNode):
         except Exception as e:  # e.g. a message without a header stamp
             self._problem("sync", f"{stream}: {type(e).__name__}: {e}")
             return
-        self._report_unmatched()
+        self.status.report_unmatched(self._sync.stats, self.cfg["sync_tolerance_s"])
         if match is not None:
             # A frame with detections is not replaced by a newer one without while it waits for the worker.
             self._slot.put(match, priority=int("detections" in match))
-
-    def _report_unmatched(self) -> None:
-        """Name the stream whose stamps match no image (sync.stats.unmatched grew): problems_<stream>_stamp."""
-        stats = self._sync.stats
-        for stream, n in list(stats.unmatched.items()):
-            if n > self._unmatched_seen.get(stream, 0):
-                self._unmatched_seen[stream] = n
-                offset = stats.nearest_offset_s.get(stream)
-                self._problem(f"{stream}_stamp", (
-                    f"images dropped: no {stream} message stamped within sync_tolerance_s "
-                    f"({self.cfg['sync_tolerance_s']} s) of them ("
-                    + (f"nearest {stream} stamp {offset:+.3f} s off" if offset is not None else f"no {stream} queued")
-                    + f"); the {stream} stream must carry the stamp of the image it belongs to"))
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         self._reset_requested.set()
@@ -219,6 +212,16 @@ class PoseNode(ManagedPoseNode):
             self.get_logger().warning(f"model:={cfg['model']}: {est.model_note}")
         if est.requires_depth and not cfg["use_depth"]:
             raise ConfigError(f"model {est.model_name!r} needs depth: set use_depth:=true")
+        if self._search_mode:
+            if not est.can_search:
+                raise ConfigError(f"detections_source depth: model {est.model_name!r} cannot find objects without "
+                                  "detections (use model:=geometric, or detections_source:=topic with a detector)")
+            targets = {label: cfg["max_instances"] for label in est.labels}
+            self._search_targets = targets
+            from megapose_ros.background_search import BackgroundSearch
+            self._search = BackgroundSearch(
+                lambda rgb, K, depth, known: est.search(rgb, K, depth, targets, self.cfg["score_threshold"], known),
+                cfg["search_period_s"], lambda e: self._problem("search", f"{type(e).__name__}: {e}"))
         self._tracker = PoseTracker(
             est, mode=cfg["mode"], score_threshold=cfg["score_threshold"], lost_after_frames=cfg["lost_after_frames"],
             reinit_iou_threshold=cfg["reinit_iou_threshold"], n_refiner_iterations=cfg["n_refiner_iterations"],
@@ -311,7 +314,10 @@ class PoseNode(ManagedPoseNode):
         if inputs is None:
             return
         try:
-            out = self._tracker.step(inputs.rgb, inputs.K, inputs.boxes, inputs.depth)
+            if self._search_mode:
+                out = self._search_step(frame, inputs)
+            else:
+                out = self._tracker.step(inputs.rgb, inputs.K, inputs.boxes, inputs.depth)
         except Exception as e:
             return self._problem("estimator", f"{type(e).__name__}: {e}")
         for p in out.problems:
@@ -327,12 +333,39 @@ class PoseNode(ManagedPoseNode):
         self.status.frame_done(out, inputs.boxes is None, stamp, time.monotonic() - t0,
                                self.get_clock().now().nanoseconds)
 
+    def _search_step(self, frame: dict[str, Any], inputs):
+        """detections_source depth: mode estimate searches this frame; mode track tracks the objects found and
+        offers the frame to the background search, whose finds start tracks (megapose_ros.background_search)."""
+        header, tracker = frame["image"].header, self._tracker
+        if self.cfg["mode"] == "estimate":
+            found = self._tracker.estimator.search(inputs.rgb, inputs.K, inputs.depth, self._search_targets,
+                                                   self.cfg["score_threshold"])
+            self.outputs.publish_proposals(found.proposals, header)
+            return tracker.found_frame(inputs.K, found.poses)
+        done = self._search.take()       # found on an earlier frame: tracked on from this one
+        started = 0
+        if done is not None:
+            searched_header, found = done
+            self.outputs.publish_proposals(found.proposals, searched_header)
+            started = tracker.add_found(inputs.K, found.poses)
+        out = tracker.step(inputs.rgb, inputs.K, None, inputs.depth)
+        out.events["new_found"] += started
+        lost = any(out.events[k] for k in ("lost_no_detection", "lost_low_score", "lost_error"))
+        self._search.offer(header, inputs.rgb, inputs.K, inputs.depth, [(t.label, t.TCO) for t in tracker.tracks],
+                           len(tracker.tracks), lost)
+        return out
+
     # ----------------------------------------------------------------- diagnostics
     def diagnostics_status(self) -> dict[str, Any]:
         """The status dict of /diagnostics (see megapose_ros.node_status)."""
-        return self.status.status(self.get_fully_qualified_name().lstrip("/"), self.cfg, self.lifecycle_state(),
-                                  self._converter.intrinsics_used, self._sync, self._slot, self._stale_gate,
-                                  self._heap_trimmer)
+        status = self.status.status(self.get_fully_qualified_name().lstrip("/"), self.cfg, self.lifecycle_state(),
+                                    self._converter.intrinsics_used, self._sync, self._slot, self._stale_gate,
+                                    self._heap_trimmer)
+        if self._search is not None:
+            status["values"].update(search_runs=self._search.runs, search_running=self._search.running,
+                                    search_last_s=self._search.last_s)
+        status["values"]["detections_source"] = self.cfg["detections_source"]
+        return status
 
     def _publish_diagnostics(self) -> None:
         try:
@@ -346,6 +379,8 @@ class PoseNode(ManagedPoseNode):
         """Ask the worker to stop and wait up to `timeout_s`; True if it ended (a frame in progress may not)."""
         self._stop.set()
         self._slot.close()
+        if self._search is not None:
+            self._search.close()     # a search in progress is not waited for
         if self._worker is not None:
             self._worker.join(timeout_s)
         try:

@@ -1,5 +1,5 @@
 """Everything the pose node publishes about the objects of a frame: ~/poses, the per-instance topics,
-~/detections, ~/markers, /tf, ~/overlay and MoveIt's /collision_object; with the names that stay with a
+~/detections, ~/markers, /tf, ~/overlay, MoveIt's /collision_object and (no detector) ~/proposals; with the names that stay with a
 track (TF children, instance topics, collision ids), the symmetric-pose filter, and what the meshes give
 them (marker meshes, collision meshes, symmetries), taken once from the estimator's mesh database."""
 from __future__ import annotations
@@ -10,7 +10,7 @@ from geometry_msgs.msg import PoseStamped
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import Image
 from tf2_msgs.msg import TFMessage
-from vision_msgs.msg import Detection3DArray
+from vision_msgs.msg import Detection2DArray, Detection3DArray
 from visualization_msgs.msg import MarkerArray
 
 from megapose_core.object_symmetries import SymmetricPoseFilter, load_symmetries
@@ -19,6 +19,7 @@ from megapose_ros.frame_names import InstanceFrameNames
 from megapose_ros.instance_topics import InstancePublishers
 from megapose_ros.overlay import draw_overlay
 from megapose_ros.parameters import COLLISION_MESH_MAX_FACES
+from msg_adapters.detections import boxes_to_detections
 from msg_adapters.image import numpy_to_image
 from msg_adapters.markers import MeshResource, poses_to_marker_array
 from msg_adapters.poses import ObjectPose, pose_to_msg, poses_to_detection3d_array
@@ -43,6 +44,8 @@ class PoseOutputs:
         self.pub_markers = node.create_publisher(MarkerArray, "~/markers", 10)
         self.pub_tf = node.create_publisher(TFMessage, "/tf", RELIABLE_100)
         self.pub_overlay = None   # created when publish_overlay is (or becomes) true
+        self.pub_proposals = (node.create_publisher(Detection2DArray, "~/proposals", 10)
+                              if cfg["detections_source"] == "depth" else None)
         self.pub_collision = None
         if cfg["publish_collision_objects"]:
             from moveit_msgs.msg import CollisionObject   # the real moveit_msgs, or the stand-in of ros_interfaces/
@@ -124,6 +127,11 @@ class PoseOutputs:
                 self.pub_overlay = self.node.create_publisher(Image, "~/overlay", qos_profile_sensor_data)
             image = draw_overlay(rgb, K, [(o.label, o.TCO, o.extents, o.score) for o in objects])
             self.pub_overlay.publish(numpy_to_image(image, "rgb8", header))
+
+    def publish_proposals(self, proposals, header) -> None:
+        """~/proposals: what an object search tried (box, label, score), with the header of the frame searched."""
+        if self.pub_proposals is not None:
+            self.pub_proposals.publish(boxes_to_detections([(p.label, p.box, p.score) for p in proposals], header))
 
     def publish_collision_ops(self, ops, header=None) -> None:
         """Publish planning-scene operations [(add|move|remove, id, label, TCO)] (see collision_scene)."""

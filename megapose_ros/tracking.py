@@ -319,3 +319,46 @@ class PoseTracker:
         self.tracks = sorted(kept, key=lambda t: t.track_id)
         out.objects = [t for t in self.tracks if t.low_score_frames == 0]
         return out
+
+    # -- objects found by a search (no detector) -----------------------------------------------------
+    def found_frame(self, K: np.ndarray, found: Sequence[Any]) -> FrameOutput:
+        """Mode estimate with an object search: the objects ``found`` (results with .label, .TCO, .score,
+        .box) are this frame's objects; each keeps the id of the previous frame's object of its label whose
+        box it overlaps most (:func:`associate`), the others get new ids."""
+        out = FrameOutput(objects=[])
+        found = [f for f in found if f.TCO is not None]
+        pairs, unpaired = associate([(t.label, t.pose_box or t.det_box) for t in self.tracks], found)
+        by_found = {fi: self.tracks[ti] for ti, fi in pairs.items()}
+        kept = []
+        for fi, f in enumerate(found):
+            track = by_found.get(fi)
+            if track is None:
+                track = Track(self._new_id(), f.label, np.eye(4), 0.0)
+                out.events["new"] += 1
+            TCO = np.asarray(f.TCO, dtype=np.float64)
+            kept.append(replace(track, TCO=TCO, score=float(f.score), det_box=tuple(f.box),
+                                pose_box=self._projected_box(K, f.label, TCO), frames_without_detection=0,
+                                source="search", low_score_frames=0))
+        out.events["lost_no_detection"] += len(self.tracks) - len(pairs)
+        self.tracks = sorted(kept, key=lambda t: t.track_id)
+        out.objects = list(self.tracks)
+        return out
+
+    def add_found(self, K: np.ndarray, found: Sequence[Any]) -> int:
+        """Mode track with an object search: each object ``found`` (on an earlier frame) that no live track
+        of its label overlaps (box IoU ≥ ``reinit_iou_threshold``) starts a track at its pose, tracked from
+        the next frame on. Returns how many tracks it started."""
+        started = 0
+        for f in found:
+            if f.TCO is None:
+                continue
+            TCO = np.asarray(f.TCO, dtype=np.float64)
+            box = self._projected_box(K, f.label, TCO)
+            if any(t.label == f.label and box_iou(t.pose_box or t.det_box, box) >= self.reinit_iou_threshold
+                   for t in self.tracks):
+                continue
+            self.tracks.append(Track(self._new_id(), f.label, TCO, float(f.score), det_box=tuple(f.box),
+                                     pose_box=box, source="search"))
+            started += 1
+        self.tracks.sort(key=lambda t: t.track_id)
+        return started

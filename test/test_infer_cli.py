@@ -78,3 +78,23 @@ def test_infer_cli_runs_training_run_folders(example, models_dir, capsys):
     assert rc == 0
     assert "coarse-rgb-906902141+refiner-rgb-653307694" in capsys.readouterr().err
     assert [r["label"] for r in json.loads((example / "outputs/object_data.json").read_text())] == ["obj_000005"]
+
+
+def test_infer_cli_finds_the_meshes_without_detections(tmp_path, lmo_dir, capsys):
+    """--detections none: no inputs/object_data.json, the geometric model searches LM-O image 3 (its Kinect
+    depth, mm) for the can; without --depth the CLI says what is missing."""
+    ex = tmp_path / "lmo-im3"
+    (ex / "meshes").mkdir(parents=True)
+    shutil.copy(lmo_dir / "test/000002/rgb/000003.png", ex / "image_rgb.png")
+    shutil.copy(lmo_dir / "test/000002/depth/000003.png", ex / "image_depth.png")     # depth_scale 1: mm
+    shutil.copy(lmo_dir / "models/obj_000005.ply", ex / "meshes/obj_000005.ply")
+    K = json.loads((lmo_dir / "test/000002/scene_camera.json").read_text())["3"]["cam_K"]
+    (ex / "camera_data.json").write_text(json.dumps({"K": np.reshape(K, (3, 3)).tolist(), "resolution": [480, 640]}))
+    assert infer_main([str(ex), "--detections", "none", "--model", "geometric"]) == 2
+    assert "give --depth" in capsys.readouterr().err
+    assert infer_main([str(ex), "--detections", "none", "--model", "geometric", "--depth"]) == 0
+    records = json.loads((ex / "outputs/object_data.json").read_text())
+    assert [r["label"] for r in records] == ["obj_000005"] and records[0]["score"] >= 0.3
+    gt = next(g for g in json.loads((lmo_dir / "test/000002/scene_gt.json").read_text())["3"] if g["obj_id"] == 5)
+    assert np.linalg.norm(np.asarray(records[0]["TWO"][1]) - np.asarray(gt["cam_t_m2c"]) / 1000) < 0.01
+    assert (ex / "visualizations/all_results.png").is_file()

@@ -31,7 +31,7 @@ def test_manifest_is_valid_format_3_with_the_rosdep_keys(monkeypatch):
     keys = {"numpy": "python3-numpy", "scipy": "python3-scipy", "cv2": "python3-opencv", "yaml": "python3-yaml",
             "tqdm": "python3-tqdm", "matplotlib": "python3-matplotlib", "PIL": "python3-pil",
             "OpenGL": "python3-opengl", "trimesh": "python3-trimesh-pip", "torch": "python3-pytorch-pip",
-            "pyrender": "python3-pyrender-pip", "rclpy": "rclpy", "ament_index_python": "ament_index_python",
+            "pyrender": "python3-pyrender-pip", "numba": "python3-numba", "rclpy": "rclpy", "ament_index_python": "ament_index_python",
             "builtin_interfaces": "builtin_interfaces", "rcl_interfaces": "rcl_interfaces",
             "sensor_msgs": "sensor_msgs", "geometry_msgs": "geometry_msgs", "std_msgs": "std_msgs",
             "std_srvs": "std_srvs", "vision_msgs": "vision_msgs", "visualization_msgs": "visualization_msgs",

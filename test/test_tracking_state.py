@@ -328,3 +328,36 @@ def test_new_objects_wait_for_later_frames_while_the_found_are_tracked(est):
     # 0 = every new object at once; mode estimate estimates every detection on every frame.
     assert len(make(est, max_new_objects_per_frame=0).step(RGB, K, dets).objects) == 3
     assert len(make(est, mode="estimate", max_new_objects_per_frame=1).step(RGB, K, dets).objects) == 3
+
+
+# ---------------------------------------------------------------- objects found by a search (no detector)
+def _found(label, T, score=0.7):
+    box = projected_box(K, T, EXTENTS[label])
+    return SimpleNamespace(label=label, TCO=T.copy(), score=score, box=box)
+
+
+def test_search_finds_start_tracks_once_and_keep_them():
+    est = FakeEstimator()
+    mug = pose_at(0.0, 0.0, 1.0)
+    est.scene = [("mug", mug)]
+    tracker = PoseTracker(est, mode="track")
+    assert tracker.add_found(K, [_found("mug", mug)]) == 1
+    out = tracker.step(RGB, K, None)                    # tracked from the next frame on, without detections
+    assert [t.label for t in out.objects] == ["mug"] and out.events["tracked"] == 1
+    # The same object found again by a later search: no second track; another mug elsewhere: a new one.
+    other = pose_at(0.3, 0.0, 1.0)
+    assert tracker.add_found(K, [_found("mug", mug), _found("mug", other)]) == 1
+    assert sorted(t.track_id for t in tracker.tracks) == [1, 2]
+
+
+def test_search_results_are_the_objects_of_a_frame_in_mode_estimate():
+    est = FakeEstimator()
+    tracker = PoseTracker(est, mode="estimate")
+    mug, duck = pose_at(0.0, 0.0, 1.0), pose_at(0.2, 0.0, 1.0)
+    first = tracker.found_frame(K, [_found("mug", mug), _found("duck", duck)])
+    ids = {t.label: t.track_id for t in first.objects}
+    assert first.events["new"] == 2 and set(ids) == {"mug", "duck"}
+    moved = pose_at(0.01, 0.0, 1.0)
+    second = tracker.found_frame(K, [_found("mug", moved)])        # the duck not found this time
+    assert [(t.label, t.track_id) for t in second.objects] == [("mug", ids["mug"])]
+    assert np.allclose(second.objects[0].TCO, moved) and second.events["lost_no_detection"] == 1

@@ -7,6 +7,7 @@ with the package.
 """
 from __future__ import annotations
 
+import json
 import resource
 import statistics
 import time
@@ -36,6 +37,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--track-steps", type=int, default=30)
     parser.add_argument("--skip-estimate", action="store_true", help="only time the tracking step")
     parser.add_argument("--compile", action="store_true", help="torch.compile the backbones")
+    parser.add_argument("--detections", default="box", choices=["box", "none"],
+                        help="none: time the object search without detections instead (geometric model, LM-O image "
+                             "3 and its 8 targets): search_s (median of --search-runs) and each stage's share")
+    parser.add_argument("--search-runs", type=int, default=3)
 
 
 def _lmo_scene(data: str | None):
@@ -73,6 +78,40 @@ def _track_all_objects(meshes_dir: Path, args, threads: int) -> dict:
             "track_ms_per_object": round(ms / len(previous), 2)}
 
 
+def _search(args, threads: int) -> dict:
+    """The whole-frame search of LM-O image 3 for its 8 objects (no detections): ``search_s`` (median), the
+    stages' seconds and shares, and what it found against the ground truth (ADD-S < 0.1 d: right)."""
+    from scipy.spatial import cKDTree
+
+    from ..estimators import create_estimator
+    from ..evaluation.bop_io import read_ply_vertices
+    scene = lmo_frame(args.data)
+    if scene is None:
+        return {"search_skipped": "no LM-O data (--data, $MEGAPOSE_SHARED_DIR or ../shared)"}
+    meshes_dir, rgb, depth, K, _ = scene
+    labels = sorted(p.stem for p in meshes_dir.glob("obj_*.ply"))
+    gt = lmo_image3_poses(meshes_dir, labels)
+    est = create_estimator(meshes_dir, model="geometric", use_depth=True, labels=list(gt), num_threads=threads)
+    est.search(rgb, K, depth)                       # warm-up: the compiled kernels load
+    runs = [est.search(rgb, K, depth) for _ in range(max(1, args.search_runs))]
+    totals = [r.timings["total"] for r in runs]
+    mid = runs[int(np.argsort(totals)[len(totals) // 2])]
+    info = json.loads((meshes_dir.parent / "models_eval" / "models_info.json").read_text())
+    right = 0
+    for pose in mid.poses:
+        pts = read_ply_vertices(meshes_dir.parent / "models_eval" / f"{pose.label}.ply") / 1000.0
+        T = gt[pose.label]
+        adds = cKDTree(pts @ T[:3, :3].T + T[:3, 3]).query(pts @ pose.TCO[:3, :3].T + pose.TCO[:3, 3])[0].mean()
+        right += int(adds < 0.1 * info[str(int(pose.label[4:]))]["diameter"] / 1000.0)
+    stages = {k: v for k, v in mid.timings.items() if k != "total"}
+    out = {"search_s": round(statistics.median(totals), 2), "search_runs": len(runs), "search_found": len(mid.poses),
+           "search_right": right, "search_targets": len(gt), "search_regions": mid.n_regions,
+           "search_pairs": mid.n_pairs}
+    out.update({f"search_{k}_s": round(v, 3) for k, v in stages.items()})
+    out.update({f"search_{k}_share": round(v / mid.timings["total"], 2) for k, v in stages.items()})
+    return out
+
+
 def cpu_flags() -> str:
     """"avx512_bf16", "avx2" or "" (which of these the CPU has, from /proc/cpuinfo): numbers differ by CPU."""
     try:
@@ -89,6 +128,9 @@ def run(args) -> dict:
     from ..runtime import configure_runtime
 
     threads = configure_runtime(args.threads)
+    if args.detections == "none":
+        return {"benchmark": "pipeline", "model": "geometric", "detections": "none", "threads": threads,
+                "cpu": cpu_flags(), **_search(args, threads)}
     meshes_dir, label, rgb, depth, K, box, TCO_gt, scene = _lmo_scene(args.data)
     model = args.model
     if model == "auto":

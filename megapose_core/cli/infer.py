@@ -5,7 +5,8 @@ EXAMPLE_DIR holds ``image_rgb.png``, optional ``image_depth.png`` (uint16, mm), 
 [x1, y1, x2, y2]}]``) and ``meshes/<label>/<mesh>.ply|obj`` (or ``meshes/<label>.ply``). It writes
 ``outputs/object_data.json`` (``[{"label", "TWO": [[qx, qy, qz, qw], [tx, ty, tz]]}]``, metres, the
 camera as world frame — the official format) and ``visualizations/{contour_overlay,mesh_overlay,
-all_results}.png``.
+all_results}.png``. ``--detections none`` needs no ``inputs/object_data.json``: the model searches the image
+for every mesh of ``meshes/`` (``--max-instances`` each; needs ``--depth`` and the geometric model).
 """
 from __future__ import annotations
 
@@ -21,8 +22,8 @@ import numpy as np
 from ..openmp_env import prefer_short_openmp_spin
 
 
-def read_example(example_dir: Path, use_depth: bool):
-    """(rgb [H, W, 3] uint8, depth [H, W] metres or None, K [3, 3], detections list)."""
+def read_example(example_dir: Path, use_depth: bool, with_detections: bool = True):
+    """(rgb [H, W, 3] uint8, depth [H, W] metres or None, K [3, 3], detections list; [] without them)."""
     from ..estimation.results import Detection
     rgb_path = example_dir / "image_rgb.png"
     if not rgb_path.is_file():
@@ -41,6 +42,8 @@ def read_example(example_dir: Path, use_depth: bool):
         if not depth_path.is_file():
             raise ValueError(f"--depth given but {depth_path} does not exist")
         depth = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000.0
+    if not with_detections:
+        return rgb, depth, K, []
     objects = json.loads((example_dir / "inputs" / "object_data.json").read_text())
     detections = [Detection(o["label"], tuple(float(v) for v in o["bbox_modal"]), o.get("score")) for o in objects]
     return rgb, depth, K, detections
@@ -66,6 +69,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--coarse-run-dir", type=Path, default=None, help="a coarse training run folder")
     parser.add_argument("--refiner-run-dir", type=Path, default=None, help="a refiner training run folder")
     parser.add_argument("--depth", action="store_true", help="read image_depth.png (RGB-D models, ICP)")
+    parser.add_argument("--detections", default="file", choices=["file", "none"],
+                        help="file: inputs/object_data.json; none: no detections, the model finds the meshes itself "
+                             "(needs --depth and --model geometric)")
+    parser.add_argument("--max-instances", type=int, default=1, help="--detections none: objects per mesh at most")
     parser.add_argument("--mesh-units", default="mm", choices=["mm", "cm", "m"])
     parser.add_argument("--so3-grid-size", type=int, default=None, choices=[72, 512, 576, 4608])
     parser.add_argument("--n-refiner-iterations", type=int, default=None)
@@ -79,8 +86,12 @@ def main(argv: list[str] | None = None) -> int:
     from ..visualization import contour_overlay, mesh_overlay, pose_overlay_panel, render_full
 
     example_dir = args.example_dir
+    search = args.detections == "none"
+    if search and not args.depth:
+        print("megapose-infer: --detections none finds the objects in the depth image: give --depth", file=sys.stderr)
+        return 2
     try:
-        rgb, depth, K, detections = read_example(example_dir, args.depth)
+        rgb, depth, K, detections = read_example(example_dir, args.depth, with_detections=not search)
     except (OSError, KeyError, ValueError, json.JSONDecodeError) as exc:
         print(f"megapose-infer: {exc}", file=sys.stderr)
         return 2
@@ -103,9 +114,20 @@ def main(argv: list[str] | None = None) -> int:
     except (DepthRequired, EmbeddedModelMissing) as exc:
         print(f"megapose-infer: {exc}", file=sys.stderr)
         return 2
-    print(f"[megapose-infer] model {estimator.model_name}, {len(detections)} detection(s), "
-          f"loaded in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
-    results = estimator.estimate(rgb, K, detections, depth=depth)
+    if search and not estimator.can_search:
+        print(f"megapose-infer: model {estimator.model_name!r} cannot find objects without detections "
+              "(use --model geometric)", file=sys.stderr)
+        return 2
+    print(f"[megapose-infer] model {estimator.model_name}, "
+          + ("no detections: searching for " + ", ".join(estimator.labels) if search else
+             f"{len(detections)} detection(s)") + f", loaded in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    if search:
+        found = estimator.search(rgb, K, depth, {label: args.max_instances for label in estimator.labels})
+        results = found.poses
+        print(f"[megapose-infer] search: {len(results)} found of {found.n_pairs} (region, mesh) pairs tried in "
+              f"{found.timings['total']:.1f} s", file=sys.stderr)
+    else:
+        results = estimator.estimate(rgb, K, detections, depth=depth)
     out_dir = example_dir / "outputs"
     out_dir.mkdir(parents=True, exist_ok=True)
     records = []

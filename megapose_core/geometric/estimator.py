@@ -28,6 +28,8 @@ poses onto the new depth image, then the same verification of the same points (n
 compares boxes itself), so that a track that slides onto the table loses its score. Scores are in [0, 1]
 like the network's; 0.3 (the node's ``score_threshold``) separates confirmed poses from unconfirmed ones.
 The renderer is created only if something asks for it (overlays).
+
+Without detections, :meth:`GeometricPoseEstimator.search` finds the objects in the frame (:mod:`.search`).
 """
 from __future__ import annotations
 

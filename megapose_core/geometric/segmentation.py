@@ -33,7 +33,8 @@ class SegmentationSettings:
         downsample: work on every n-th pixel of each axis.
         plane_tau: RANSAC inlier band of a support plane (metres) at 1 m; it grows with z² like sensor noise.
         plane_iterations: RANSAC draws per plane. max_planes: support planes removed at most.
-        min_plane_fraction: a plane is a support only if it holds this much of the valid pixels.
+        min_plane_fraction: a plane is a support only if it holds this much of the image's pixels (a table, a
+            shelf or a wall fills a good part of the view; an object's face does not).
         scales: (depth_step metres, depth_step_rel, normal_step_deg or None) per scale, finest first.
         min_pixels: smallest segment kept (pixels of the full-resolution image).
         border_px: segments reaching this close to the image border are dropped (cut by the border: what
@@ -109,7 +110,6 @@ def fit_plane_ransac(points: np.ndarray, tau: float, iterations: int, rng: np.ra
     if len(points) < 3:
         return None
     band = tau * points[:, 2] ** 2 + 0.002
-    best, best_count = None, -1
     picks = rng.integers(0, len(points), (iterations, 3))
     a, b, c = points[picks[:, 0]], points[picks[:, 1]], points[picks[:, 2]]
     normals = np.cross(b - a, c - a)
@@ -122,7 +122,7 @@ def fit_plane_ransac(points: np.ndarray, tau: float, iterations: int, rng: np.ra
     if not len(counts):
         return None
     k = int(np.argmax(counts))
-    best, best_count = (normals[k], offsets[k]), counts[k]
+    best = (normals[k], offsets[k])
     inliers = np.abs(points @ best[0] + best[1]) < band
     if inliers.sum() >= 3:
         q = points[inliers]
@@ -132,25 +132,33 @@ def fit_plane_ransac(points: np.ndarray, tau: float, iterations: int, rng: np.ra
     return best
 
 
-def _normals(points: np.ndarray, valid: np.ndarray) -> np.ndarray:
+def _normals(points: np.ndarray, valid: np.ndarray, depth_step: float, depth_step_rel: float) -> np.ndarray:
     """[h, w, 3] unit normals of organised points [h, w, 3] from central differences of the box-filtered
-    points (0 where a neighbour is missing)."""
+    points; 0 (unknown) where a neighbour is missing or lies across a depth step (no surface to take a
+    normal of: a crease there would only be the step's shadow)."""
     weight = cv2.blur(valid.astype(np.float32), (3, 3))
     smooth = np.stack([cv2.blur(points[..., i] * valid, (3, 3)) for i in range(3)], -1) / np.maximum(weight, 1e-6)[..., None]
+    z = points[..., 2]
     du = np.zeros_like(smooth)
     dv = np.zeros_like(smooth)
     du[:, 1:-1] = smooth[:, 2:] - smooth[:, :-2]
     dv[1:-1] = smooth[2:] - smooth[:-2]
+    flat = np.ones(valid.shape, bool)
+    limit = depth_step + depth_step_rel * z
+    flat[:, 1:-1] &= np.abs(z[:, 2:] - z[:, :-2]) < limit[:, 1:-1]
+    flat[1:-1] &= np.abs(z[2:] - z[:-2]) < limit[1:-1]
+    flat[:, [0, -1]] = flat[[0, -1]] = False
     n = np.cross(du, dv)
     norm = np.linalg.norm(n, axis=-1, keepdims=True)
-    ok = valid & (weight > 0.99) & (norm[..., 0] > 1e-12)
+    ok = valid & flat & (weight > 0.99) & (norm[..., 0] > 1e-12)
     return np.where(ok[..., None], n / np.maximum(norm, 1e-12), 0.0)
 
 
 def _discontinuities(points: np.ndarray, normals: np.ndarray | None, valid: np.ndarray, depth_step: float,
                      depth_step_rel: float, normal_step_deg: float | None) -> np.ndarray:
-    """[h, w] bool: pixels across which the surface breaks (to the right or below: depth step, or normal
-    angle where both normals are known)."""
+    """[h, w] bool: pixels where the surface breaks with a neighbour to the right or below: across a depth
+    step the farther pixel (an edge belongs to the surface in front, so a segment keeps its outline), at a
+    normal angle both (a crease splits the two faces)."""
     z = points[..., 2]
     edge = np.zeros(valid.shape, bool)
     cos_max = np.cos(np.radians(normal_step_deg)) if normal_step_deg is not None else None
@@ -158,14 +166,15 @@ def _discontinuities(points: np.ndarray, normals: np.ndarray | None, valid: np.n
         a = (slice(0, z.shape[0] - dy), slice(0, z.shape[1] - dx))
         b = (slice(dy, None), slice(dx, None))
         both = valid[a] & valid[b]
-        step = np.abs(z[a] - z[b]) > depth_step + depth_step_rel * np.minimum(z[a], z[b])
-        broken = both & step
+        step = both & (np.abs(z[a] - z[b]) > depth_step + depth_step_rel * np.minimum(z[a], z[b]))
+        edge[a] |= step & (z[a] > z[b])
+        edge[b] |= step & (z[b] > z[a])
         if cos_max is not None:
             na, nb = normals[a], normals[b]
             known = (np.abs(na).sum(-1) > 0) & (np.abs(nb).sum(-1) > 0)
-            broken |= both & known & ((na * nb).sum(-1) < cos_max)
-        edge[a] |= broken
-        edge[b] |= broken
+            crease = both & ~step & known & ((na * nb).sum(-1) < cos_max)
+            edge[a] |= crease
+            edge[b] |= crease
     return edge
 
 
@@ -204,7 +213,6 @@ def propose_regions(depth: np.ndarray, K: np.ndarray, settings: SegmentationSett
     rng = np.random.default_rng(seed)
     support = np.zeros_like(valid)
     planes = []
-    n_valid = int(valid.sum())
     for _ in range(s.max_planes):
         candidates = valid & ~support
         idx = np.flatnonzero(candidates)
@@ -217,14 +225,15 @@ def propose_regions(depth: np.ndarray, K: np.ndarray, settings: SegmentationSett
         normal, offset = plane
         dist = np.abs(points @ normal + offset)
         inliers = candidates & (dist < s.plane_tau * small ** 2 + 0.002)
-        if inliers.sum() < s.min_plane_fraction * n_valid:
+        if inliers.sum() < s.min_plane_fraction * valid.size:
             break
         support |= inliers
         planes.append((normal, offset) if offset > 0 else (-normal, -offset))   # the camera (origin) on the + side
     free = valid & ~support
     if exclude is not None:
         free &= ~exclude
-    normals = _normals(points, valid)
+    fine = s.scales[0]
+    normals = _normals(points, valid, fine[0], fine[1])
     regions: list[Region] = []
     min_small = s.min_pixels / (n * n)
 

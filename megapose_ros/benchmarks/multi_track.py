@@ -29,6 +29,10 @@ def add_multi_track_arguments(parser) -> None:
                         help="multi-object tracking run: input duration (s); 0 leaves it out")
     parser.add_argument("--multi-track-period-s", type=float, default=2.0,
                         help="period of the camera's sway in the multi-object sequence (s)")
+    parser.add_argument("--multi-track-search", action="store_true",
+                        help="no boxes at all: the node finds the objects itself (detections_source depth) and "
+                             "searches again in the background all along (search_period_s 0.5): the tracking "
+                             "rate while a search runs")
 
 
 def _pose_error(TCO: np.ndarray, T_gt: np.ndarray, sym_R: np.ndarray, sym_t_m: np.ndarray) -> tuple[float, float]:
@@ -74,7 +78,8 @@ def multi_track_phase(args, model: str, use_depth: bool, local: bool) -> dict:
     out = {"multi_scene": "lmo scene 2 image 3, moving camera", "multi_n_objects": len(labels),
            "multi_rate_hz": rate, "multi_duration_s": args.multi_track_s, "multi_sway_period_s": period,
            "multi_sequence_build_s": round(time.monotonic() - t, 1)}
-    dets = [(label, box, 1.0) for label, box in boxes]
+    search = bool(getattr(args, "multi_track_search", False))
+    dets = None if search else [(label, box, 1.0) for label, box in boxes]
     messages = [frame_messages(0, f.rgb, K, dets if i == 0 else None, f.depth, "camera_optical")
                 for i, f in enumerate(frames)]
     domain = (args.domain_id if args.domain_id is not None else random.randint(100, 199)) + 2
@@ -85,17 +90,20 @@ def multi_track_phase(args, model: str, use_depth: bool, local: bool) -> dict:
               "detections_timeout_s": args.detections_timeout_s,
               "detections_wall_timeout_s": args.detections_wall_timeout_s, "diagnostics_period_s": 0.5,
               "skip_stale_frames": not args.no_skip_stale_frames}
+    if search:
+        params.update(detections_source="depth", search_period_s=0.5)
+        out["multi_detections_source"] = "depth"
     if args.score_threshold is not None:
         params["score_threshold"] = float(args.score_threshold)
     node = PoseNodeProcess(params, ros_process_env(domain, local_transport=local))
     sent: dict[int, int] = {}                                        # stamp → sequence index
     try:
         with PoseNodeClient(domain, reliable=bool(args.reliable), use_depth=True, name="megapose_bench_multi",
-                            local_transport=local) as client:
+                            local_transport=local, detections=not search) as client:
             if client.wait_ready(args.startup_timeout_s) != "ready":
                 raise RuntimeError(f"multi-track node not ready: {client.diagnostics.get('last_error')}")
             # Frame 0 carries the boxes: resend it (best effort may lose it) until the node has them.
-            for _ in range(20):
+            for _ in range(0 if search else 20):
                 stamp = time.time_ns()
                 restamp(messages[0], stamp)
                 client.publish(messages[0])
@@ -138,12 +146,14 @@ def multi_track_phase(args, model: str, use_depth: bool, local: bool) -> dict:
     steady = [f for f in later if f.stamp_ns >= first.received_ns] or later
     n_poses = sum(len(f.objects) for f in later)
     span = (later[-1].received_ns - first.received_ns) / NS if later else 0.0
-    out["multi_track_hz"] = round(n_poses / span / len(labels), 2) if span > 0 else 0.0
+    tracked = {o["label"] for f in later for o in f.objects} or set(labels)
+    out["multi_objects_tracked"] = len(tracked)
+    out["multi_track_hz"] = round(n_poses / span / len(tracked), 2) if span > 0 else 0.0
     out["multi_frames_hz"] = round(len(later) / span, 2) if span > 0 else 0.0
     lat = [(f.received_ns - f.stamp_ns) / 1e6 for f in steady]
     out["multi_latency_ms"] = round(statistics.median(lat), 1) if lat else None
     out["multi_latency_ms_p90"] = round(float(np.percentile(lat, 90)), 1) if lat else None
-    out["multi_frames_incomplete"] = sum(1 for f in later if len({o["label"] for o in f.objects}) < len(labels))
+    out["multi_frames_incomplete"] = sum(1 for f in later if len({o["label"] for o in f.objects}) < len(tracked))
     out["multi_frames_tracked"] = len(later)
     t_err, r_err, t_drift, r_drift = [], [], [], []
     per_object: dict[str, list[float]] = {label: [] for label in labels}
@@ -173,6 +183,6 @@ def multi_track_phase(args, model: str, use_depth: bool, local: bool) -> dict:
         out["multi_error_mm_p90"] = round(float(np.percentile(t_err, 90)), 2)
         out["multi_error_deg_p90"] = round(float(np.percentile(r_err, 90)), 2)
         out["multi_error_mm_median_per_object"] = {l: round(statistics.median(v), 1) for l, v in per_object.items() if v}
-    for key in ("track_steps", "estimate_steps", "frames_skipped_stale", "frames_dropped_stale"):
-        out[f"multi_node_{key}"] = int(diag.get(key, 0) or 0)
+    for key in ("track_steps", "estimate_steps", "frames_skipped_stale", "frames_dropped_stale", "search_runs"):
+        out[f"multi_node_{key}"] = int(float(diag.get(key, 0) or 0))
     return out

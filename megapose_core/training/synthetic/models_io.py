@@ -38,7 +38,6 @@ def ply_bytes(mesh: Mesh, texture_file: str | None) -> bytes:
     v = np.asarray(mesh.vertices, np.float64) * 1000.0
     n = np.asarray(mesh.vertex_normals, np.float64)
     props = ["x", "y", "z", "nx", "ny", "nz"]
-    columns = [v.astype("<f4"), n.astype("<f4")]
     fields = [(p, "<f4") for p in props]
     textured = mesh.uv is not None and mesh.texture is not None
     if textured:
