@@ -7,6 +7,9 @@ import numpy as np
 from sensor_msgs.msg import Image
 
 
+MAX_PLAUSIBLE_DEPTH_M = 20.0   # a median depth beyond this is not metres (depth cameras see up to ~10 m)
+
+
 class DepthProblem(NamedTuple):
     """kind: the diagnostics key (problems_<kind>); text: one line naming the stream and what to do;
     unusable: True when the frame cannot be used (no pose from it), False for a warning only."""
@@ -23,6 +26,9 @@ def depth_problems(msg: Image, depth: np.ndarray, image_frame_id: str) -> list[D
       camera (e.g. a RealSense's aligned_depth_to_color), else the depth is read at the wrong pixels;
     - depth_saturated (unusable): every valid pixel at one and the same value (e.g. all 65535 in 16UC1): a
       saturated or stuck sensor, no depth in it;
+    - depth_units (unusable): 32FC1 values whose median is above ``MAX_PLAUSIBLE_DEPTH_M``: millimetres
+      written as metres (a driver or a converter that forgot to scale), which would put every object
+      about a kilometre away;
     - depth (unusable): no valid (finite, > 0) pixel.
     """
     out = []
@@ -36,5 +42,10 @@ def depth_problems(msg: Image, depth: np.ndarray, image_frame_id: str) -> list[D
     elif valid.size > 1 and valid.min() == valid.max():
         out.append(DepthProblem("depth_saturated", f"depth image is saturated: every valid pixel at "
                                 f"{float(valid.max()):.5g} m ({msg.encoding}); no depth to use", True))
+    elif msg.encoding == "32FC1" and float(np.median(valid)) > MAX_PLAUSIBLE_DEPTH_M:
+        out.append(DepthProblem("depth_units", f"32FC1 depth must be metres, but its values look like millimetres "
+                                f"(median {float(np.median(valid)):.0f}, range {float(valid.min()):.0f}-"
+                                f"{float(valid.max()):.0f}); scale the depth by 0.001 or publish 16UC1 millimetres",
+                                True))
     return out
 

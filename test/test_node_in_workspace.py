@@ -163,6 +163,12 @@ def test_rectified_intrinsics_depth_problems_and_tf_without_frame(tmp_path):
             send(saturated, expect_output=False)            # no pose from a saturated depth image
             diag("problems_depth_saturated")
 
+            def millimetres(msgs):                          # 32FC1 written in mm: poses a kilometre away
+                msgs["depth"] = numpy_to_image(1000 * depth, "32FC1", msgs["image"].header)
+            send(millimetres, expect_output=False)          # no pose, the unit named
+            v = diag("problems_depth_units")
+            assert "look like millimetres" in v["last_error"] and "median 750" in v["last_error"]
+
             send(frame_id="")                               # poses, but no TF without a parent frame
             diag("problems_tf_frame")
 
@@ -183,7 +189,7 @@ def test_rectified_intrinsics_depth_problems_and_tf_without_frame(tmp_path):
         code, _ = node.stop()
     log = node.log_text()
     assert code == 0, log[-2000:]
-    for kind in ("depth_frame", "depth_saturated", "tf_frame", "depth_stamp"):
+    for kind in ("depth_frame", "depth_saturated", "depth_units", "tf_frame", "depth_stamp"):
         assert f"{kind}: " in log, kind                # each warned (throttled) in the node's log
     assert tf_frames and all(parent == "cam" for parent, _ in tf_frames)
 

@@ -2,7 +2,6 @@
 box centre, the best hypothesis, the namespaced TF prefix, depth problems, the stream whose stamps match
 no image, detections whose estimate fails backing off, the launch arguments, the CLI tools without the
 package's environment."""
-import math
 import os
 import subprocess
 import sys
@@ -156,6 +155,15 @@ def test_depth_problems():
     assert [p.kind for p in depth_problems(msg, depth_to_numpy(msg), "cam")] == ["depth_saturated"]
     msg = _depth_msg(np.zeros((3, 4)))
     assert [(p.kind, p.unusable) for p in depth_problems(msg, depth_to_numpy(msg), "cam")] == [("depth", True)]
+    # 32FC1 in millimetres (a converter that forgot the 0.001): named, unusable, its values in the text;
+    # the same millimetres as 16UC1 are right, and a far but metric 32FC1 scene is not flagged.
+    msg = _depth_msg(1000 * good)
+    (p,) = depth_problems(msg, depth_to_numpy(msg), "cam")
+    assert p.kind == "depth_units" and p.unusable and "millimetres" in p.text and "median 1000" in p.text
+    msg = _depth_msg(np.round(1000 * good).astype(np.uint16), encoding="16UC1")
+    assert depth_problems(msg, depth_to_numpy(msg), "cam") == []
+    msg = _depth_msg(good * 8)
+    assert depth_problems(msg, depth_to_numpy(msg), "cam") == []
 
 
 def test_sync_names_the_stream_whose_stamps_match_no_image():
