@@ -40,6 +40,7 @@
   <exec_depend>python3-pytorch-pip</exec_depend>
   <exec_depend>python3-pyrender-pip</exec_depend>
   <exec_depend>python3-numba</exec_depend>
+  <exec_depend>python3-threadpoolctl</exec_depend>
   <!-- Synthetic training data only: rosdep install with MEGAPOSE_TRAINING=1 in the environment -->
   <exec_depend condition="$MEGAPOSE_TRAINING == 1">python3-pybullet-pip</exec_depend>
 

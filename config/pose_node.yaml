@@ -3,7 +3,7 @@
 # Installed to share/megapose_ros/config/. '/**' applies to the node whatever its name or namespace.
 # Live (ros2 param set while running): mode, n_refiner_iterations, track_refiner_iterations,
 # score_threshold, lost_after_frames, low_score_frames, max_new_objects_per_frame, search_period_s,
-# publish_overlay, publish_tf. The others are read at start.
+# publish_overlay, publish_tf, remove_collision_objects_on_deactivate. The others are read at start.
 /**:
   ros__parameters:
     # Folder of object meshes: <label>.ply|obj|... or <label>/<one mesh file> (required).
@@ -118,8 +118,12 @@
     # Publish each tracked object to MoveIt's planning scene: moveit_msgs/CollisionObject on
     # /collision_object (reliable), id = <tf_prefix><label>[_n], header = the image's, the mesh decimated
     # to at most 1000 triangles (metres); ADD on first sight, MOVE while tracked, REMOVE when the track is
-    # lost, on ~/reset and on the lifecycle cleanup.
+    # lost, on ~/reset, on the lifecycle cleanup and shutdown, and when the node stops (SIGINT/SIGTERM).
     publish_collision_objects: false
+    # Lifecycle deactivate REMOVEs the collision objects too (they are added again on the first frame
+    # after activate). Default: kept while inactive, the objects are still there while the arm moves.
+    # Live.
+    remove_collision_objects_on_deactivate: false
     # Torch CPU threads (0 = torch default).
     num_threads: 0
     # Period of the /diagnostics message (s).

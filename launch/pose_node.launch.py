@@ -12,6 +12,8 @@ the params file (default: the installed config/pose_node.yaml, every parameter w
 namespace:=cam1 (or an enclosing PushRosNamespace) moves the node and everything it publishes but /tf and
 /diagnostics: /cam1/megapose/poses, ..., its inputs /cam1/image, ... unless remapped to absolute names,
 and its TF frames cam1/megapose/<label>. use_sim_time:=true for a bag played with --clock; log_level:=debug.
+respawn:=true starts the node again whenever it exits (after respawn_delay, 1.0 s): each clean stop (SIGINT,
+SIGTERM) removes its collision objects and leaves no shared memory behind; a crash (SIGKILL) cannot.
 Written to the ROS 2 Jazzy launch / launch_ros API.
 """
 from launch import LaunchDescription
@@ -48,6 +50,8 @@ NODE_ARGUMENTS = {
     "namespace": ("", "Namespace of the node (its outputs become /<namespace>/megapose/...)."),
     "use_sim_time": ("", "true: stamp with the /clock time (a bag played with --clock); empty = params file."),
     "log_level": ("info", "Log level of the node: debug | info | warn | error."),
+    "respawn": ("false", "true: start the node again whenever it exits (a crash, a lifecycle manager's shutdown)."),
+    "respawn_delay": ("1.0", "Seconds to wait before starting it again (with respawn)."),
 }
 
 
@@ -60,6 +64,8 @@ def _node(context):
     remappings = [(topic, LaunchConfiguration(topic).perform(context)) for topic in TOPICS]
     return [Node(package="megapose_ros", executable="pose_node", name="megapose", output="screen",
                  namespace=LaunchConfiguration("namespace").perform(context),
+                 respawn=LaunchConfiguration("respawn").perform(context).lower() == "true",
+                 respawn_delay=float(LaunchConfiguration("respawn_delay").perform(context)),
                  parameters=[LaunchConfiguration("params_file").perform(context), overrides],
                  remappings=remappings,
                  arguments=["--ros-args", "--log-level", LaunchConfiguration("log_level").perform(context)])]

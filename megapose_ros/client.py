@@ -9,8 +9,8 @@ integration tests.
   client, all in a private rclpy context spun by a background thread.
 
 Every process gets loopback-only discovery and an explicit domain id (`ros_process_env`), and, with Fast
-DDS (the default RMW) and no profile of the user's, `FASTDDS_PROFILE`: shared-memory transport with 16 MiB
-segments beside UDP on 127.0.0.1. With the built-in transports, best-effort 640x480 images at 30 Hz
+DDS (the default RMW) and no profile of the user's, `fastdds_profiles.LOCAL_TRANSPORT_PROFILE`: shared-memory
+transport with 16 MiB segments beside UDP on 127.0.0.1. With the built-in transports, best-effort 640x480 images at 30 Hz
 between two processes of this host lose most samples (13-50 of 90 arrived in a test here) and reliable
 ones stall for the 3 s heartbeat when a fragment is lost; with it all arrive, in a few ms.
 """
@@ -30,59 +30,14 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from megapose_ros.fastdds_profiles import LOCAL_TRANSPORT_PROFILE, use_profile
+
 NS_PER_S = 1_000_000_000
 NODE_NAME = "megapose"
 
 
-FASTDDS_PROFILE = """<?xml version="1.0" encoding="UTF-8"?>
-<!-- megapose_ros: large messages between processes of one host (see megapose_ros/client.py) -->
-<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <transport_descriptors>
-    <transport_descriptor>
-      <transport_id>megapose_shm</transport_id>
-      <type>SHM</type>
-      <segment_size>16777216</segment_size>
-    </transport_descriptor>
-    <transport_descriptor>
-      <transport_id>megapose_udp_loopback</transport_id>
-      <type>UDPv4</type>
-      <sendBufferSize>4194304</sendBufferSize>
-      <receiveBufferSize>4194304</receiveBufferSize>
-      <interfaceWhiteList><address>127.0.0.1</address></interfaceWhiteList>
-    </transport_descriptor>
-  </transport_descriptors>
-  <participant profile_name="megapose_local_participant" is_default_profile="true">
-    <rtps>
-      <userTransports>
-        <transport_id>megapose_shm</transport_id>
-        <transport_id>megapose_udp_loopback</transport_id>
-      </userTransports>
-      <useBuiltinTransports>false</useBuiltinTransports>
-    </rtps>
-  </participant>
-</profiles>
-"""
-_PROFILE_VARS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
-
-
-def fastdds_profile_path() -> Path:
-    """`FASTDDS_PROFILE` written to a file of the temporary folder (once per content), its path."""
-    import hashlib
-    digest = hashlib.sha256(FASTDDS_PROFILE.encode()).hexdigest()[:12]
-    path = Path(tempfile.gettempdir()) / f"megapose_ros_fastdds_{os.getuid()}_{digest}.xml"
-    if not path.is_file() or path.read_text() != FASTDDS_PROFILE:
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(FASTDDS_PROFILE)
-        os.replace(tmp, path)
-    return path
-
-
 def _add_local_transport(env: dict[str, str]) -> None:
-    if env.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp") != "rmw_fastrtps_cpp":
-        return
-    if any(env.get(v) for v in _PROFILE_VARS):  # the user's own profile wins
-        return
-    env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(fastdds_profile_path())
+    use_profile(env, LOCAL_TRANSPORT_PROFILE)   # not over a profile of the user's
 
 
 def ros_process_env(domain_id: int | None = None, base: Mapping[str, str] | None = None,

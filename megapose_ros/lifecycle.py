@@ -6,16 +6,19 @@ machine):
   loaded: success, or failure with the reason in the log and /diagnostics, back to unconfigured);
 - activate: subscribe to the inputs, process and publish;
 - deactivate: unsubscribe (no message arrives, nothing is processed: no CPU while the arm moves); the
-  model, the tracks and the objects in the MoveIt planning scene are kept, so activate resumes at once;
-- cleanup / shutdown: stop the worker, forget the model and the tracks, remove the collision objects.
+  model and the tracks are kept, so activate resumes at once; the objects in the MoveIt planning scene are
+  kept too (they are still there while the arm moves), or removed until activate with
+  ``remove_collision_objects_on_deactivate``;
+- cleanup / shutdown: stop the worker, forget the model and the tracks, remove the collision objects (and
+  wait, briefly, for MoveIt to acknowledge the REMOVE).
 
 With ``autostart`` (the default) the node configures and activates itself at start, from a thread of its
 own so that /diagnostics reports the loading meanwhile: ``ros2 run megapose_ros pose_node`` works as an
 unmanaged node does.
 
 The node class provides the hooks used here: ``_start_worker()``, ``_stop_worker()`` (-> bool),
-``_subscribe()``, ``_unsubscribe()``, the ``_loaded`` event set by the worker once its setup ended and
-``_state`` (ready | failed | ...).
+``_subscribe()``, ``_unsubscribe()``, ``_leave_scene_on_deactivate()`` (-> bool), the ``_loaded`` event set
+by the worker once its setup ended and ``_state`` (ready | failed | ...).
 """
 from __future__ import annotations
 
@@ -52,6 +55,13 @@ class ManagedPoseNode(LifecycleNode):
                 return response
         service.callback = guarded
 
+    def destroy_node(self) -> None:
+        """rclpy 7.1.6's LifecycleNode.destroy_node leaves its state machine, which holds the node's handle:
+        the node is then never finalized, nor the middleware's participant, whose shared-memory segments stay
+        in /dev/shm after the process has gone. Destroy the state machine as well."""
+        super().destroy_node()
+        self._state_machine.destroy_when_not_in_use()
+
     def lifecycle_state(self) -> str:
         """unconfigured | inactive | active | finalized (or a transition state while one runs)."""
         return self._state_machine.current_state[1]
@@ -86,7 +96,9 @@ class ManagedPoseNode(LifecycleNode):
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._unsubscribe()
-        self.get_logger().info("inactive: inputs unsubscribed, model and tracks kept")
+        removed = self._leave_scene_on_deactivate()
+        self.get_logger().info("inactive: inputs unsubscribed, model and tracks kept"
+                               + ("; collision objects removed until activate" if removed else ""))
         return TransitionCallbackReturn.SUCCESS
 
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:

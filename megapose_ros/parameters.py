@@ -154,7 +154,13 @@ PARAMETERS: dict[str, NodeParameter] = {
                                                "= <tf_prefix><label>[_n], header = the image's, the mesh "
                                                f"decimated to at most {COLLISION_MESH_MAX_FACES} triangles "
                                                "(metres); ADD on first sight, MOVE while tracked, REMOVE when the "
-                                               "track is lost, on ~/reset and on the lifecycle cleanup."),
+                                               "track is lost, on ~/reset, on the lifecycle cleanup and "
+                                               "shutdown, and when the node stops (SIGINT/SIGTERM)."),
+    "remove_collision_objects_on_deactivate": NodeParameter(False, "Lifecycle deactivate REMOVEs the collision "
+                                                            "objects too (they are added again on the first "
+                                                            "frame after activate). Default: kept while "
+                                                            "inactive, the objects are still there while the "
+                                                            "arm moves. Live.", live=True),
     "num_threads": NodeParameter(0, "Torch CPU threads (0 = torch default).", _at_least(0), "must be >= 0"),
     "diagnostics_period_s": NodeParameter(1.0, "Period of the /diagnostics message (s).", lambda v: v > 0,
                                           "must be > 0"),

@@ -33,9 +33,10 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import ParameterUninitializedException
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import CameraInfo, Image
 from std_srvs.srv import Trigger
 from vision_msgs.msg import Detection2DArray
@@ -44,6 +45,7 @@ from megapose_core.openmp_env import prefer_short_openmp_spin
 from megapose_ros.flow import HeapTrimmer, LatestSlot, StaleFrameGate
 from megapose_ros.frame_inputs import FrameConverter
 from megapose_ros.frame_names import node_frame_prefix
+from megapose_ros.fastdds_profiles import use_node_profile
 from megapose_ros.lifecycle import ManagedPoseNode
 from megapose_ros.node_status import NodeStatus
 from megapose_ros.parameters import PARAMETERS, STRING_ARRAY, ConfigError, checked_config, live_update_problem
@@ -57,6 +59,8 @@ SYNC_POLL_PERIOD_S = 0.003  # how often the wall-clock detections timeout is che
 IMAGE_QUEUE_DEPTH = 2   # DDS history depth of the image and depth subscriptions (see __init__)
 HEAP_TRIM_PERIOD_S = 5.0  # free C-heap pages go back to the system this often (flow.HeapTrimmer)
 SHUTDOWN_JOIN_S = 1.0  # the worker gets this long to finish its frame; SIGINT/SIGTERM exit within 2 s
+COLLISION_REMOVE_ACK_S = 0.5   # how long MoveIt gets to acknowledge the REMOVE of the collision objects
+SIGNAL_POLL_S = 0.1    # the executor returns this often to let a SIGINT/SIGTERM handler run
 
 
 class PoseNode(ManagedPoseNode):
@@ -231,6 +235,7 @@ class PoseNode(ManagedPoseNode):
 
     # ----------------------------------------------------------------- lifecycle hooks (megapose_ros.lifecycle)
     def _subscribe(self) -> None:
+        self.outputs.open_scene()
         if not self._subs:
             self._subs = [self.create_subscription(*spec) for spec in self._subscription_specs]
 
@@ -238,6 +243,14 @@ class PoseNode(ManagedPoseNode):
         for sub in self._subs:
             self.destroy_subscription(sub)
         self._subs = []
+
+    def _leave_scene_on_deactivate(self) -> bool:
+        """With remove_collision_objects_on_deactivate: REMOVE the planning-scene objects until activate
+        (True). By default they stay: the objects are still there while the arm moves."""
+        if not self.cfg["remove_collision_objects_on_deactivate"]:
+            return False
+        self.outputs.remove_collision_objects(COLLISION_REMOVE_ACK_S, close=True)
+        return True
 
     def _start_worker(self) -> threading.Event:
         """A new worker thread that loads the estimator, then processes frames; returns its stop event."""
@@ -383,10 +396,11 @@ class PoseNode(ManagedPoseNode):
             self._search.close()     # a search in progress is not waited for
         if self._worker is not None:
             self._worker.join(timeout_s)
-        try:
-            self.outputs.publish_collision_ops(self.outputs.collision_scene.clear())   # nothing left in the scene
-        except Exception:   # after SIGINT the context is down: nothing can be published any more
-            pass
+        # Nothing left in MoveIt's scene, acknowledged, and nothing added back by a frame still in progress.
+        if not self.outputs.remove_collision_objects(COLLISION_REMOVE_ACK_S, close=True):
+            self.get_logger().warning(f"the REMOVE of the collision objects was sent but not acknowledged within "
+                                      f"{COLLISION_REMOVE_ACK_S} s by every /collision_object subscriber (a Fast "
+                                      f"DDS profile of your own: see docs/grasping.md, 'Stopping')")
         return self._worker is None or not self._worker.is_alive()
 
 
@@ -398,18 +412,46 @@ def _image_stamp(frame: dict[str, Any]) -> int | None:
         return None
 
 
+class StopRequest:
+    """SIGINT and SIGTERM set it (``signal_name``): the node then stops on its own terms, with its context still
+    up. rclpy's own handlers would shut the context down first, after which nothing, not even the REMOVE of
+    the collision objects, can be published."""
+
+    def __init__(self):
+        self.event = threading.Event()
+        self.signal_name = ""
+
+    def install(self) -> None:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handle)
+
+    def _handle(self, signum, frame) -> None:
+        self.signal_name = signal.Signals(signum).name
+        self.event.set()
+
+
 def run(args: list[str] | None = None) -> int:
-    """Create the node and spin until SIGINT/SIGTERM; returns the exit code (0, or 2 for bad parameters)."""
-    # rclpy's own handler wakes the executor and shuts the context down, then calls the handler installed
-    # before it: for SIGTERM that would be the default one (kill the process at once), so install a no-op
-    # first and let spin() end with ExternalShutdownException.
-    signal.signal(signal.SIGTERM, lambda signum, frame: None)
-    rclpy.init(args=args)
+    """Create the node and spin until SIGINT/SIGTERM; returns the exit code (0, or 2 for bad parameters).
+
+    On a signal: the worker stops, the collision objects are removed (and acknowledged, see
+    `PoseNode.stop`), then the node, the executor and the context are torn down in that order, so that the
+    middleware deletes its participant and its shared-memory segments in /dev/shm: a node restarted all
+    day leaves nothing behind. All of it within 2 s."""
+    request = StopRequest()
+    request.install()
+    use_node_profile()   # prompt acknowledgements of the REMOVEs (see megapose_ros.fastdds_profiles)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    context = rclpy.get_default_context()
+    executor = SingleThreadedExecutor(context=context)
     node = None
     code = 0
     try:
         node = PoseNode()
-        rclpy.spin(node)
+        executor.add_node(node)
+        while not request.event.is_set() and context.ok():
+            executor.spin_once(timeout_sec=SIGNAL_POLL_S)
+        if request.signal_name:
+            node.get_logger().info(f"{request.signal_name}: stopping")
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ConfigError as e:
@@ -418,9 +460,13 @@ def run(args: list[str] | None = None) -> int:
     finally:
         if node is not None:
             if not node.stop():
-                node.get_logger().warning("the worker is still inside an estimator call: not waiting for it")
+                node.get_logger().warning("the worker is still inside an estimator call (or loading the model): "
+                                          "not waiting for it")
+            executor.remove_node(node)
             node.destroy_node()
+        executor.shutdown(timeout_sec=0.1)
         rclpy.try_shutdown()
+        context.destroy()
     return code
 
 

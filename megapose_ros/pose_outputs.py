@@ -4,6 +4,7 @@ track (TF children, instance topics, collision ids), the symmetric-pose filter, 
 them (marker meshes, collision meshes, symmetries), taken once from the estimator's mesh database."""
 from __future__ import annotations
 
+import threading
 from typing import Any, Callable
 
 from geometry_msgs.msg import PoseStamped
@@ -54,6 +55,8 @@ class PoseOutputs:
         self.instance_names = InstanceFrameNames("")   # ~/objects/<label>[_n]/pose (instance_topics)
         self.instance_pubs = InstancePublishers(lambda topic: node.create_publisher(PoseStamped, topic, 10))
         self.collision_scene = CollisionScene()
+        self._scene_lock = threading.Lock()   # the worker publishes frames, lifecycle and shutdown remove
+        self._scene_open = True               # False: no object is added until open_scene()
         self.symmetric_poses = SymmetricPoseFilter({})
         self.mesh_resources: dict = {}     # label -> MeshResource (RViz markers; cubes without one)
         self.collision_meshes: dict = {}   # label -> shape_msgs/Mesh
@@ -89,7 +92,32 @@ class PoseOutputs:
         self.frame_names.reset()
         self.instance_names.reset()
         self.symmetric_poses.reset()
-        self.publish_collision_ops(self.collision_scene.clear())
+        with self._scene_lock:
+            self.publish_collision_ops(self.collision_scene.clear())
+
+    def remove_collision_objects(self, wait_s: float = 0.0, close: bool = False) -> bool:
+        """REMOVE every object this node put in the planning scene; with ``close``, add none until
+        :meth:`open_scene` (a frame still being processed cannot put one back). ``wait_s`` > 0: wait up to that
+        long for every subscriber (MoveIt) to acknowledge them (a reliable publisher); returns False if one
+        did not in time (or the middleware is already down), True otherwise."""
+        with self._scene_lock:
+            self._scene_open = not close
+            ops = self.collision_scene.clear()
+            if self.pub_collision is None or not ops:
+                return True
+            try:
+                self.publish_collision_ops(ops)
+                if wait_s <= 0:
+                    return True
+                from rclpy.duration import Duration
+                return self.pub_collision.wait_for_all_acked(Duration(nanoseconds=int(wait_s * 1e9)))
+            except Exception:   # the context is already down: nothing can be published any more
+                return False
+
+    def open_scene(self) -> None:
+        """Tracked objects go to the planning scene again (they are added on the next frame)."""
+        with self._scene_lock:
+            self._scene_open = True
 
     def publish(self, header, tracks, rgb, K, extents: Callable[[str], Any], box_center: Callable[[str], Any],
                 held=()) -> None:
@@ -110,8 +138,10 @@ class PoseOutputs:
         self.last_header = header
         if self.pub_collision is not None:
             prefix = self.cfg["tf_prefix"]
-            self.publish_collision_ops(self.collision_scene.update(
-                [(prefix + instance, o.label, o.TCO) for o, instance in zip(named, instances)]), header)
+            with self._scene_lock:
+                if self._scene_open:
+                    self.publish_collision_ops(self.collision_scene.update(
+                        [(prefix + instance, o.label, o.TCO) for o, instance in zip(named, instances)]), header)
         self.pub_det.publish(poses_to_detection3d_array(objects, header))
         markers, self.marker_ids = poses_to_marker_array(objects, header, self.marker_ids, self.mesh_resources)
         self.pub_markers.publish(markers)

@@ -8,7 +8,7 @@ import torch
 from float32_bounds import pose_update_tol, rotation_tol
 from megapose_core.geometry.rotations import (ortho6d_to_rotmat, quat_to_rotmat, rotation_angle,
                                               rotmat_to_ortho6d, rotmat_to_quat, rotvec_to_rotmat)
-from megapose_core.geometry.transforms import (apply_refiner_output, invert_T, make_T, normalize_T,
+from megapose_core.geometry.transforms import (apply_refiner_output, invert_T, make_T, normalize_T, normalize_T_numpy,
                                                pose_update_with_reference_point, transform_points, twist_to_T)
 
 
@@ -29,6 +29,9 @@ def test_normalize_T_matches_official(golden):
     assert np.abs(T[..., :3, :3] - g["T_normalized"][..., :3, :3]).max() <= rotation_tol()
     assert np.array_equal(T[..., :3, 3], g["T_normalized"][..., :3, 3])   # the translation is copied
     assert np.abs(normalize_T(torch.from_numpy(g["T_in"]).double()).numpy() - g["T_normalized_f64"]).max() < 1e-12
+    # The numpy version (the tracking step's): the same official float64 result.
+    T64 = normalize_T_numpy(g["T_in"].astype(np.float64))
+    assert np.abs(T64 - g["T_normalized_f64"]).max() < 1e-12 and T64.dtype == np.float64
 
 
 def test_pose_update_matches_official(golden):

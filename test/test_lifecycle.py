@@ -24,12 +24,14 @@ def _call(node, client, request, timeout_s=30.0):
     return future.result()
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(150)
 def test_lifecycle_transitions_over_dds(tmp_path):
     import trimesh
     from lifecycle_msgs.msg import Transition
     from lifecycle_msgs.srv import ChangeState, GetState
     from moveit_msgs.msg import CollisionObject
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.parameter import Parameter
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
     from megapose_ros.client import PoseNodeClient, frame_messages, ros_process_env
@@ -54,6 +56,7 @@ def test_lifecycle_transitions_over_dds(tmp_path):
         with PoseNodeClient(domain, reliable=True) as client:
             get_state = client.node.create_client(GetState, "/megapose/get_state")
             change_state = client.node.create_client(ChangeState, "/megapose/change_state")
+            set_parameters = client.node.create_client(SetParameters, "/megapose/set_parameters")
             scene = []
             client.node.create_subscription(CollisionObject, "/collision_object", scene.append,
                                             QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
@@ -117,15 +120,40 @@ def test_lifecycle_transitions_over_dds(tmp_path):
             again = frame(7, True)
             assert again is not None and [o["id"] for o in again.objects] == [track_id], node_log()
 
-            # deactivate, cleanup (model and tracks released), configure again, shutdown.
+            def set_live(name, value):
+                request = SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()])
+                return _call(client.node, set_parameters, request).results[0].successful
+
+            def scene_ops(n):
+                assert client.wait_for(lambda: len(scene) >= n, 5), [(m.operation, m.id) for m in scene]
+                return [m.operation for m in scene]
+            ADD, MOVE, REMOVE = CollisionObject.ADD, CollisionObject.MOVE, CollisionObject.REMOVE
+            assert scene_ops(4) == [ADD, MOVE, MOVE, MOVE]
+
+            # With remove_collision_objects_on_deactivate (live): deactivate REMOVEs, the next frame ADDs again.
+            assert set_live("remove_collision_objects_on_deactivate", True)
+            assert transition(Transition.TRANSITION_DEACTIVATE) is True
+            assert scene_ops(5)[-1] == REMOVE and scene[-1].id == "megapose/mug"
+            assert transition(Transition.TRANSITION_ACTIVATE) is True
+            client.wait_for(lambda: subscribed() == 3, 10)
+            assert frame(8, True) is not None and scene_ops(6)[-1] == ADD
+            assert set_live("remove_collision_objects_on_deactivate", False)
+
+            # deactivate (objects kept), cleanup (model and tracks released: REMOVE), configure again.
             assert transition(Transition.TRANSITION_DEACTIVATE) and transition(Transition.TRANSITION_CLEANUP)
             assert state() == "unconfigured"
             assert client.wait_diagnostics(lambda v: v["state"] == "unconfigured", 5)
-            assert client.wait_for(lambda: scene[-1].operation == CollisionObject.REMOVE, 5), [m.operation for m in scene]
-            assert scene[-1].id == "megapose/mug" and len(scene) == 5   # + the MOVE of frame 7, the REMOVE
+            assert scene_ops(7)[-1] == REMOVE and scene[-1].id == "megapose/mug"
             assert transition(Transition.TRANSITION_CONFIGURE) is True and state() == "inactive"
-            assert transition(Transition.TRANSITION_INACTIVE_SHUTDOWN) is True
+            # shutdown while active, an object in the scene: REMOVE.
+            assert transition(Transition.TRANSITION_ACTIVATE) is True
+            client.wait_for(lambda: subscribed() == 3, 10)
+            assert frame(9, True) is not None and scene_ops(8)[-1] == ADD
+            assert transition(Transition.TRANSITION_ACTIVE_SHUTDOWN) is True
             assert state() == "finalized"
+            assert scene_ops(9)[-1] == REMOVE and scene[-1].id == "megapose/mug"
+            time.sleep(0.5)
+            assert len(scene) == 9, [m.operation for m in scene]   # nothing added back by a late frame
             assert node.poll() is None   # finalized, still answering until stopped
     finally:
         stop_process(node)

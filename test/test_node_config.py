@@ -4,8 +4,6 @@ parameter services from this process, and the launch file (checked against the n
 stand-ins for the launch packages, which are not installable here)."""
 import ast
 import random
-import sys
-import types
 
 import pytest
 import yaml
@@ -13,6 +11,7 @@ import yaml
 from megapose_core.examples import bundled_example
 from megapose_ros.client import PoseNodeClient, PoseNodeProcess, ros_process_env
 from megapose_ros.parameters import LIVE_PARAMETERS, NAMESPACED_DEFAULTS, PARAMETERS, STRING_ARRAY
+from launch_stand_in import LaunchFile
 from ros_helpers import REPO
 
 NODE_EXE = REPO / "install" / "megapose_ros" / "lib" / "megapose_ros" / "pose_node"
@@ -121,39 +120,6 @@ def test_params_file_start_and_live_parameters(tmp_path):
 
 
 # ---------------------------------------------------------------- launch file, with stand-ins
-class _Recorder:
-    def __init__(self, *args, **kwargs):
-        self.args, self.kwargs = args, kwargs
-
-
-class _LaunchConfiguration:
-    values: dict = {}
-
-    def __init__(self, name):
-        self.name = name
-
-    def perform(self, context):
-        return self.values[self.name]
-
-
-def _launch_stand_ins():
-    launch = types.ModuleType("launch")
-    launch.LaunchDescription = _Recorder
-    actions = types.ModuleType("launch.actions")
-    actions.DeclareLaunchArgument = _Recorder
-    actions.OpaqueFunction = _Recorder
-    subs = types.ModuleType("launch.substitutions")
-    subs.LaunchConfiguration = _LaunchConfiguration
-    subs.PathJoinSubstitution = _Recorder
-    launch_ros = types.ModuleType("launch_ros")
-    ros_actions = types.ModuleType("launch_ros.actions")
-    ros_actions.Node = _Recorder
-    ros_subs = types.ModuleType("launch_ros.substitutions")
-    ros_subs.FindPackageShare = _Recorder
-    return {"launch": launch, "launch.actions": actions, "launch.substitutions": subs, "launch_ros": launch_ros,
-            "launch_ros.actions": ros_actions, "launch_ros.substitutions": ros_subs}
-
-
 def test_launch_file_arguments_match_the_node(monkeypatch):
     path = SHARE / "launch" / "pose_node.launch.py"
     assert path.read_text() == (REPO / "launch" / "pose_node.launch.py").read_text()
@@ -161,29 +127,24 @@ def test_launch_file_arguments_match_the_node(monkeypatch):
     imported |= {a.name.split(".")[0] for n in ast.walk(ast.parse(path.read_text())) if isinstance(n, ast.Import)
                  for a in n.names}
     assert imported == {"launch", "launch_ros"}
-    for name, module in _launch_stand_ins().items():
-        monkeypatch.setitem(sys.modules, name, module)
-    namespace: dict = {}
-    exec(compile(path.read_text(), str(path), "exec"), namespace)
-    description = namespace["generate_launch_description"]()
-    entities = description.args[0]
-    declared = {e.args[0]: e.kwargs.get("default_value") for e in entities if e.args and isinstance(e.args[0], str)}
+    launch = LaunchFile(monkeypatch, path)
     assert {"params_file", "image", "camera_info", "depth", "detections", "model", "models_dir", "meshes_dir",
-            "device"} <= set(declared)
-    param_args = set(namespace["PARAMETER_ARGUMENTS"])
+            "device", "respawn", "respawn_delay"} <= set(launch.declared)
+    param_args = set(launch.namespace["PARAMETER_ARGUMENTS"])
     assert param_args <= set(PARAMETERS)
-    # The node it starts: the installed executable, the params file, the given parameters, the remaps.
-    _LaunchConfiguration.values = {**{k: "" for k in declared}, "params_file": "/p.yaml", "image": "/cam/color",
-                                   "camera_info": "/cam/info", "depth": "/cam/depth", "detections": "/det",
-                                   "model": "geometric", "use_depth": "true"}
-    (opaque,) = [e for e in entities if e.kwargs.get("function")]
-    (node,) = opaque.kwargs["function"](None)
+    # The node it starts: the installed executable, the params file, the given parameters, the remaps; no
+    # respawn unless asked for.
+    node = launch.node(params_file="/p.yaml", image="/cam/color", camera_info="/cam/info", depth="/cam/depth",
+                       detections="/det", model="geometric", use_depth="true")
     assert (node.kwargs["package"], node.kwargs["executable"]) == ("megapose_ros", "pose_node")
     assert node.kwargs["parameters"] == ["/p.yaml", {"model": "geometric", "use_depth": True}]
     assert dict(node.kwargs["remappings"]) == {"image": "/cam/color", "camera_info": "/cam/info",
                                                "depth": "/cam/depth", "detections": "/det"}
+    assert launch.declared["respawn"] == "false" and node.kwargs["respawn"] is False
+    assert launch.node(respawn="true", respawn_delay="3").kwargs["respawn"] is True
+    assert launch.node(respawn="true", respawn_delay="3").kwargs["respawn_delay"] == 3.0
     # The grasp-pipeline switches (booleans as booleans, the label map as the string the node parses).
-    _LaunchConfiguration.values.update(publish_collision_objects="true", autostart="false", label_map="/maps/coco.yaml")
-    (node,) = opaque.kwargs["function"](None)
+    node = launch.node(params_file="/p.yaml", model="geometric", use_depth="true", publish_collision_objects="true",
+                       autostart="false", label_map="/maps/coco.yaml")
     assert node.kwargs["parameters"][1] == {"model": "geometric", "use_depth": True, "publish_collision_objects": True,
                                             "autostart": False, "label_map": "/maps/coco.yaml"}

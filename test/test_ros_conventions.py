@@ -4,7 +4,6 @@ no image, detections whose estimate fails backing off, the launch arguments, the
 package's environment."""
 import os
 import subprocess
-import sys
 import types
 
 import numpy as np
@@ -252,19 +251,11 @@ def test_failed_detection_does_not_starve_the_others():
 
 # ---------------------------------------------------------------- launch arguments
 def test_launch_file_has_namespace_sim_time_and_log_level(monkeypatch):
-    from test_node_config import _LaunchConfiguration, _launch_stand_ins
-    for name, module in _launch_stand_ins().items():
-        monkeypatch.setitem(sys.modules, name, module)
-    path = REPO / "launch" / "pose_node.launch.py"
-    namespace: dict = {}
-    exec(compile(path.read_text(), str(path), "exec"), namespace)
-    entities = namespace["generate_launch_description"]().args[0]
-    declared = {e.args[0]: e.kwargs.get("default_value") for e in entities if e.args and isinstance(e.args[0], str)}
+    from launch_stand_in import LaunchFile
+    launch = LaunchFile(monkeypatch)
+    declared = launch.declared
     assert declared["namespace"] == "" and declared["log_level"] == "info" and declared["use_sim_time"] == ""
-    _LaunchConfiguration.values = {**{k: "" for k in declared}, "params_file": "/p.yaml", "namespace": "cam1",
-                                   "use_sim_time": "true", "log_level": "debug"}
-    (opaque,) = [e for e in entities if e.kwargs.get("function")]
-    (node,) = opaque.kwargs["function"](None)
+    node = launch.node(params_file="/p.yaml", namespace="cam1", use_sim_time="true", log_level="debug")
     assert node.kwargs["namespace"] == "cam1" and node.kwargs["name"] == "megapose"
     assert node.kwargs["parameters"] == ["/p.yaml", {"use_sim_time": True}]
     assert node.kwargs["arguments"] == ["--ros-args", "--log-level", "debug"]

@@ -415,3 +415,45 @@ def test_view_point_samples_confirm_a_rendered_object(lmo_image3, lmo_estimator)
     v = verify(samples, obs)
     assert v.depth[0] > 0.9 and v.outline[0] > 0.8 and v.color[0] > 0.8 and v.score[0] > 0.6, v.terms(0)
     assert v.score[1] < 0.3, v.terms(1)
+
+
+def test_compiled_terms_equal_the_numpy_reference_on_lmo(lmo_image3, lmo_estimator):
+    """verify() computes its terms in one compiled loop (kernels.verification_terms); its numpy twin is the
+    reference: on LM-O image 3, for the 8 GT poses, turned and shifted ones, each also under another
+    object's mesh (96 poses), with and without boxes and with holes (0 and NaN) in the depth, every term,
+    the score and the rank agree to 1e-12 and the visible samples exactly."""
+    rgb, depth, K, gt = lmo_image3
+    rng = np.random.default_rng(3)
+    labels = sorted(gt)
+    poses, pose_labels, boxes = [], [], []
+    for i, label in enumerate(labels):
+        for k in range(6):
+            T = gt[label][0].copy()
+            if k:
+                angle = rng.normal(size=3)
+                T[:3, :3] = cv2.Rodrigues(angle / np.linalg.norm(angle) * 0.15 * k)[0] @ T[:3, :3]
+                T[:3, 3] += rng.normal(size=3) * 0.004 * k
+            for mesh in (label, labels[(i + 1 + k) % len(labels)]):
+                poses.append(T)
+                pose_labels.append(mesh)
+                boxes.append(gt[label][1])
+    vps = lmo_estimator.viewpoints
+    idx = vps.label_indices(pose_labels)
+    samples = samples_from_view_points(vps.view_points(idx, torch.as_tensor(np.stack(poses), dtype=torch.float32)),
+                                       torch.as_tensor(K), vps.label_has_colors(idx))
+    holed = depth.copy()
+    holed[200:260, 250:330] = np.nan
+    holed[300:310] = 0
+    s = lmo_estimator.verification_settings
+    box_t = torch.as_tensor(np.asarray(boxes, dtype=np.float64))
+    n_confirmed = 0
+    for d in (depth, holed):
+        frame = frame_of(d, rgb, K)
+        for b in (box_t, None):
+            fast, ref = verify(samples, frame, b, s, compiled=True), verify(samples, frame, b, s, compiled=False)
+            for name in fast.TERMS + ("rank",):
+                x, y = getattr(fast, name).double().numpy(), getattr(ref, name).double().numpy()
+                np.testing.assert_allclose(x, y, rtol=0, atol=1e-12, err_msg=name)   # NaN colour terms alike
+            assert torch.equal(fast.visible, ref.visible)
+            n_confirmed += int((fast.score >= SCORE_THRESHOLD).sum())
+    assert len(poses) == 96 and n_confirmed >= 8   # the comparison covers confirmed poses too

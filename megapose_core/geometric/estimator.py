@@ -46,7 +46,7 @@ from ..estimation.results import Detection, PoseEstimate, SearchResult, check_pr
 from ..geometry.boxes import camera_points_boxes, clip_boxes
 from ..geometry.camera import check_K
 from ..geometry.depth import valid_pixels_in_box
-from ..geometry.transforms import normalize_T
+from ..geometry.transforms import normalize_T, normalize_T_numpy
 from ..hypotheses import DEFAULT_SO3_GRID_SIZE
 from ..meshes import MeshDatabase
 from .placement import place_hypotheses
@@ -150,11 +150,13 @@ class GeometricPoseEstimator(PoseEstimator):
         depth = np.asarray(depth)
         if depth.shape != rgb.shape[:2]:
             raise ValueError(f"depth must be [H, W] = {list(rgb.shape[:2])} like the image, got {list(depth.shape)}")
-        K_t = torch.as_tensor(np.asarray(K, dtype=np.float32)).reshape(1, 3, 3)
-        check_K(K_t)
+        K = np.asarray(K, dtype=np.float64)
+        K = K.reshape(3, 3) if K.size == 9 else K
+        if K.shape != (3, 3) or not (np.isfinite(K).all() and K[0, 0] > 0 and K[1, 1] > 0):
+            check_K(torch.as_tensor(K))    # raises, naming the problem (the cheap test above passes a good K)
         # Not sanitised here (a full-image pass per frame): every reader treats 0, NaN, inf and negative
         # values as "no measurement" (megapose_core.geometry.depth).
-        return np.asarray(depth, dtype=np.float32), np.asarray(K, dtype=np.float64).reshape(3, 3)
+        return np.asarray(depth, dtype=np.float32), K
 
     # -- stages ------------------------------------------------------------------------------------
     def _coarse_bands(self, labels: Sequence[str]) -> torch.Tensor:
@@ -351,7 +353,7 @@ class GeometricPoseEstimator(PoseEstimator):
         silhouette = np.concatenate((vp.contour_points.numpy(), vp.points.numpy()), 1)
         new_boxes = camera_points_boxes(silhouette, K)
         total = time.perf_counter() - t0
-        TCO_out = normalize_T(refined.double()).numpy()                                                # [B, 4, 4]
+        TCO_out = normalize_T_numpy(refined.numpy())                                                   # [B, 4, 4]
         terms = checked.all_terms()
         for j, i in enumerate(keep):
             r = results[i]

@@ -4,7 +4,8 @@ each call, not on the arithmetic; one loop over the points, compiled, does the s
 
 Each kernel writes its results into arrays given by the caller and follows the rules of the function
 that calls it, where those rules are documented: :func:`align_points` for
-:func:`.sparse_icp.align_points_to_depth`, :func:`coarse_scores` for :func:`.sparse_scores.score_hypotheses`.
+:func:`.sparse_icp.align_points_to_depth`, :func:`coarse_scores` for :func:`.sparse_scores.score_hypotheses`,
+:func:`verification_terms` for :func:`.verification.verify` (whose numpy twin is kept as its reference).
 
 Compiled on first use and cached on disk (``cache=True``: numba's cache beside this file, or
 ``$NUMBA_CACHE_DIR`` where the package folder is read-only). One thread each, without the GIL
@@ -342,3 +343,143 @@ def coarse_scores(view_directions, view_points, view_valid, view_contour, contou
             union = (x2 - x1) * (y2 - y1) + max(boxes[n, 2] - boxes[n, 0], 0.0) * max(boxes[n, 3] - boxes[n, 1], 0.0) - inter
             iou = inter / union if union > 0 else 0.0
         scores[n] = agreement * iou
+
+
+@numba.njit(cache=True, inline="always")
+def _project(K, x, y, z):
+    """Pixel coordinates of a camera-frame point: K p over its depth clamped to 0.1 m
+    (megapose_core.geometry.pixels.camera_to_pixels)."""
+    s = max(z, 0.1)
+    return (K[0, 0] * x + K[0, 2] * z) / s, (K[1, 1] * y + K[1, 2] * z) / s
+
+
+@numba.njit(cache=True, inline="always")
+def _nearest(u, v, H, W):
+    """(column, row, inside) of the nearest pixel (megapose_core.geometry.pixels.nearest_pixels; the
+    indices are only meaningful when inside)."""
+    inside = u > -0.5 and u < W - 0.5 and v > -0.5 and v < H - 0.5
+    if not inside:
+        return 0, 0, False
+    return min(max(int(math.floor(u + 0.5)), 0), W - 1), min(max(int(math.floor(v + 0.5)), 0), H - 1), True
+
+
+@numba.njit(cache=True, inline="always")
+def _depth_at(depth, u, v):
+    """(observed depth at float pixel coordinates, 0 outside the image or unmeasured; inside)
+    (megapose_core.geometry.depth.sample_depth)."""
+    col, row, inside = _nearest(u, v, depth.shape[0], depth.shape[1])
+    if not inside:
+        return 0.0, False
+    return _read_depth(depth, row, col), True
+
+
+@numba.njit(cache=True, nogil=True)
+def verification_terms(points, valid, colors, has_color, contour_points, contour_dirs, contour_valid, depth, rgb,
+                       rgb_scale, K, depth_tau, contour_tau, jump, inside_px, outside_px, min_contour,
+                       outline_prior, chroma_mismatch, min_color, dark, min_samples, out_u, out_v, out_visible,
+                       out_terms):
+    """The per-pose terms of :func:`.verification.verify` (its numpy twin ``_terms_numpy`` is the reference),
+    one pass over each pose's samples.
+
+    Inputs: ``points`` [B, N, 3] float64, ``valid`` [B, N] bool, ``colors`` [B, N, 3] float64 (NaN: not looked
+    up), ``has_color`` [B] bool (all False: no colour term), ``contour_points`` [B, M, 3], ``contour_dirs``
+    [B, M, 2], ``contour_valid`` [B, M]; the frame's ``depth`` [H, W] float32 metres, ``rgb`` [H, W, 3]
+    (divided by ``rgb_scale``), ``K`` [3, 3] float64; the settings (``outside_px`` [k] float64).
+
+    Writes: ``out_u``, ``out_v`` [B, N] the samples' pixel coordinates, ``out_visible`` [B, N] the samples
+    rendered and not occluded, ``out_terms`` [B, 7]: depth agreement, measured, hidden, outline, outline
+    samples counted, colour (NaN: none), colour samples.
+    """
+    B, N = valid.shape
+    M = contour_valid.shape[1]
+    H, W = depth.shape
+    inv_cm2 = 1.0 / chroma_mismatch ** 2
+    for b in range(B):
+        # Surface samples: depth agreement, seen / occluded, colour.
+        weight = 0.0
+        n_agree = 0
+        n_free = 0
+        n_valid = 0
+        n_seen = 0
+        n_color = 0
+        color_sum = 0.0
+        x1 = y1 = np.inf
+        x2 = y2 = -np.inf
+        for i in range(N):
+            px, py, pz = points[b, i, 0], points[b, i, 1], points[b, i, 2]
+            u, v = _project(K, px, py, pz)
+            out_u[b, i] = u
+            out_v[b, i] = v
+            col, row, inside = _nearest(u, v, H, W)
+            o = _read_depth(depth, row, col) if inside else 0.0
+            z = pz if valid[b, i] else 0.0
+            n_valid += valid[b, i]
+            # depth_agreement of the rendered depth z
+            on = z > 0
+            diff = o - z
+            occluded_a = False
+            if on and o > 0:
+                if abs(diff) < depth_tau:
+                    n_agree += 1
+                    weight += 1 - (diff / depth_tau) ** 2
+                elif diff >= depth_tau:
+                    n_free += 1
+                occluded_a = diff <= -depth_tau
+            out_visible[b, i] = on and not occluded_a
+            seen = valid[b, i] and o > 0
+            if not seen:
+                continue
+            n_seen += 1
+            if not (o <= z - depth_tau):       # seen and not occluded: the box of the hidden term
+                x1, x2 = min(x1, u), max(x2, u)
+                y1, y2 = min(y1, v), max(y2, v)
+            if has_color[b] and abs(o - z) < depth_tau and inside:
+                cr, cg, cb = colors[b, i, 0], colors[b, i, 1], colors[b, i, 2]
+                if math.isfinite(cr) and math.isfinite(cg) and math.isfinite(cb):
+                    ir, ig, ib = rgb[row, col, 0] / rgb_scale, rgb[row, col, 1] / rgb_scale, rgb[row, col, 2] / rgb_scale
+                    if (ir + ig + ib) / 3 > dark and (cr + cg + cb) / 3 > dark:
+                        si, sm = max(ir + ig + ib, 1e-6), max(cr + cg + cb, 1e-6)
+                        d2 = (ir / si - cr / sm) ** 2 + (ig / si - cg / sm) ** 2
+                        color_sum += max(1 - d2 * inv_cm2, 0.0)
+                        n_color += 1
+        denom = n_agree + n_free
+        out_terms[b, 0] = weight / max(denom, 1) if denom >= min_samples else 0.0
+        out_terms[b, 1] = n_seen / max(n_valid, 1)
+        # hidden: occluded samples inside the box of the seen, unoccluded ones
+        n_hidden = 0
+        for i in range(N):
+            if not valid[b, i]:
+                continue
+            u, v = out_u[b, i], out_v[b, i]
+            if u >= x1 and u <= x2 and v >= y1 and v <= y2:
+                col, row, inside = _nearest(u, v, H, W)
+                o = _read_depth(depth, row, col) if inside else 0.0
+                if o > 0 and o <= points[b, i, 2] - depth_tau:
+                    n_hidden += 1
+        out_terms[b, 2] = n_hidden / max(n_seen, 1)
+        # Outline: confirmed samples across which the observed depth jumps.
+        n_counted = 0
+        n_support = 0
+        for j in range(M):
+            if not contour_valid[b, j]:
+                continue
+            cx, cy, cz = contour_points[b, j, 0], contour_points[b, j, 1], contour_points[b, j, 2]
+            u, v = _project(K, cx, cy, cz)
+            du, dv = contour_dirs[b, j, 0], contour_dirs[b, j, 1]
+            o_in, in_ok = _depth_at(depth, u - inside_px * du, v - inside_px * dv)
+            if not (in_ok and o_in > 0) or o_in < cz - contour_tau:
+                continue                     # not measured, or occluded: says nothing
+            jumps = False
+            out_of_view = False
+            for k in range(outside_px.shape[0]):
+                o_out, out_ok = _depth_at(depth, u + outside_px[k] * du, v + outside_px[k] * dv)
+                out_of_view |= not out_ok
+                jumps |= out_ok and (o_out <= 0 or abs(o_out - o_in) > jump)
+            if out_of_view and not jumps:
+                continue                     # cut by the image border
+            n_counted += 1
+            n_support += jumps and abs(o_in - cz) < contour_tau
+        out_terms[b, 3] = n_support / max(n_counted, 1) if n_counted >= min_contour else outline_prior
+        out_terms[b, 4] = n_counted
+        out_terms[b, 5] = color_sum / max(n_color, 1) if n_color >= min_color else np.nan
+        out_terms[b, 6] = n_color

@@ -24,14 +24,17 @@ def samples_from_view_points(vp: ViewPoints, K: torch.Tensor, has_color: torch.T
     The outline's outward image-plane direction is the projection of the viewpoint's 3D outward direction
     at each outline point (a 1 mm step, projected with K).
     """
-    c = vp.contour_points.double()
-    Kd = K.double().numpy()
-    u0, v0 = camera_to_pixels(c.numpy(), Kd)
-    u1, v1 = camera_to_pixels((c + 1e-3 * vp.contour_directions.double()).numpy(), Kd)
-    dirs = torch.from_numpy(np.stack((u1 - u0, v1 - v0), -1))
-    norm = dirs.norm(dim=-1, keepdim=True)
-    contour_valid = vp.contour_valid & (norm[..., 0] > 1e-6) & (c[..., 2] > 0)
-    return PoseSamples(points=vp.points.double(), valid=vp.valid & (vp.points[..., 2] > 0),
-                       colors=vp.colors.double(),
-                       has_color=torch.as_tensor(has_color, dtype=torch.bool).reshape(len(vp.points)),
-                       contour_points=c, contour_dirs=dirs / norm.clamp_min(1e-9), contour_valid=contour_valid)
+    c = vp.contour_points.numpy().astype(np.float64)
+    Kd = K.numpy().astype(np.float64, copy=False)
+    u0, v0 = camera_to_pixels(c, Kd)
+    u1, v1 = camera_to_pixels(c + 1e-3 * vp.contour_directions.numpy().astype(np.float64), Kd)
+    dirs = np.stack((u1 - u0, v1 - v0), -1)
+    norm = np.sqrt((dirs ** 2).sum(-1))
+    points = vp.points.numpy()
+    contour_valid = vp.contour_valid.numpy() & (norm > 1e-6) & (c[..., 2] > 0)
+    tensor = torch.from_numpy
+    return PoseSamples(points=tensor(points.astype(np.float64)), valid=tensor(vp.valid.numpy() & (points[..., 2] > 0)),
+                       colors=tensor(vp.colors.numpy().astype(np.float64)),
+                       has_color=torch.as_tensor(has_color, dtype=torch.bool).reshape(len(points)),
+                       contour_points=tensor(c), contour_dirs=tensor(dirs / np.maximum(norm, 1e-9)[..., None]),
+                       contour_valid=tensor(contour_valid))

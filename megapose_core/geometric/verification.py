@@ -47,7 +47,7 @@ import torch
 from ..geometry.boxes import box_iou, masked_boxes
 from ..geometry.depth import sample_depth, sample_image
 from ..geometry.pixels import camera_to_pixels
-from .depth_agreement import depth_agreement
+from .depth_agreement import MIN_SAMPLES, depth_agreement
 
 
 @dataclasses.dataclass
@@ -172,6 +172,16 @@ def ranking_key(depth, coverage, outline, color, hidden, s: "VerificationSetting
     return combination_features(depth, coverage, outline, color, hidden, s, saturate=False) @ np.asarray(s.weights[1:])
 
 
+def score_and_rank(depth, coverage, outline, color, hidden, s: "VerificationSettings") -> tuple[np.ndarray, np.ndarray]:
+    """(:func:`combined_score`, :func:`ranking_key`) [B] of the terms [B], the features computed once
+    (√min(x, 1) = min(√x, 1): the saturated features are the unsaturated ones capped)."""
+    features = combination_features(depth, coverage, outline, color, hidden, s, saturate=False)
+    w = np.asarray(s.weights[1:])
+    rank = features @ w
+    features[:, 2:4] = np.minimum(features[:, 2:4], 1.0)
+    return 1.0 / (1.0 + np.exp(-(features @ w + s.weights[0]))), rank
+
+
 @dataclasses.dataclass
 class Verification:
     """Per pose [B]: ``depth`` agreement in [0, 1]; ``outline`` fraction of confirmed outline samples with a
@@ -280,25 +290,16 @@ def _hidden_fraction(u: np.ndarray, v: np.ndarray, measured: np.ndarray, occlude
     return (occluded & inside).sum(-1) / np.maximum(measured.sum(-1), 1)
 
 
-def verify(samples: PoseSamples, obs: Frame, boxes: torch.Tensor | None = None,
-           settings: VerificationSettings | None = None) -> Verification:
-    """Verification of B poses (module docstring for the input contract).
+TERM_COLUMNS = ("depth", "measured", "hidden", "outline", "n_contour", "color", "n_color")   # of the [B, 7] terms
 
-    Args:
-        samples: :class:`PoseSamples` of the B poses. obs: the frame.
-        boxes: [B, 4] detection boxes (x1, y1, x2, y2) of full estimates, or None (tracking).
-        settings: :class:`VerificationSettings`.
 
-    Returns:
-        :class:`Verification`; ``score`` = :func:`combined_score` of its terms.
-    """
-    s = settings or VerificationSettings()
-    dtype = samples.points.dtype
-    # numpy inside: for a few thousand samples the per-operation cost of torch would dominate.
-    as64 = lambda x: x.numpy().astype(np.float64, copy=False)  # noqa: E731
-    points, valid, K = as64(samples.points), samples.valid.numpy(), obs.K.double().numpy()
+def _terms_numpy(points, valid, colors, has_color, contour_points, contour_dirs, contour_valid, depth, rgb, K,
+                 s: VerificationSettings):
+    """The per-pose terms in numpy, the reference of :func:`.kernels.verification_terms` (same inputs as
+    numpy arrays, ``colors`` None without colours). Returns (u [B, N], v [B, N], visible [B, N], terms [B, 7]
+    in the order of ``TERM_COLUMNS``)."""
     u, v = camera_to_pixels(points, K)
-    observed, _ = sample_depth(obs.depth.numpy(), u, v)
+    observed, _ = sample_depth(depth, u, v)
     z = np.where(valid, points[..., 2], 0.0)
     agreement = depth_agreement(torch.from_numpy(z), torch.from_numpy(observed), s.depth_tau)
     seen = valid & (observed > 0)
@@ -306,23 +307,72 @@ def verify(samples: PoseSamples, obs: Frame, boxes: torch.Tensor | None = None,
     occluded = seen & (observed <= z - s.depth_tau)
     measured = seen.sum(1) / np.maximum(valid.sum(1), 1)
     hidden = _hidden_fraction(u, v, seen, occluded)
+    outline, n_contour = _outline_support(contour_points, contour_dirs, contour_valid, depth, K, s)
+    color, n_color = _color_similarity(points, colors, has_color, rgb, K, agree, s)
+    terms = np.stack((agreement.score.numpy(), measured, hidden, outline, n_contour, color, n_color), -1)
+    return u, v, agreement.visible.numpy(), terms.astype(np.float64)
+
+
+def _terms_compiled(points, valid, colors, has_color, contour_points, contour_dirs, contour_valid, depth, rgb, K,
+                    s: VerificationSettings):
+    """:func:`_terms_numpy` by :func:`.kernels.verification_terms` (one compiled pass per pose)."""
+    from . import kernels
+    B, N = valid.shape
+    c64 = lambda x: np.ascontiguousarray(x, dtype=np.float64)  # noqa: E731
+    u, v = np.empty((B, N)), np.empty((B, N))
+    visible, terms = np.empty((B, N), dtype=np.bool_), np.empty((B, 7))
+    use_color = colors is not None
+    kernels.verification_terms(
+        c64(points), np.ascontiguousarray(valid, dtype=np.bool_), c64(colors) if use_color else np.zeros((B, N, 3)),
+        np.ascontiguousarray(has_color, dtype=np.bool_) if use_color else np.zeros(B, dtype=np.bool_),
+        c64(contour_points), c64(contour_dirs), np.ascontiguousarray(contour_valid, dtype=np.bool_),
+        np.ascontiguousarray(depth, dtype=np.float32), np.ascontiguousarray(rgb),
+        255.0 if rgb.dtype == np.uint8 else 1.0, c64(K), float(s.depth_tau), float(s.contour_tau), float(s.jump),
+        float(s.contour_inside_px), np.asarray(s.contour_outside_px, dtype=np.float64), int(s.min_contour),
+        float(s.outline_prior), float(s.chroma_mismatch), int(s.min_color), float(s.dark), MIN_SAMPLES,
+        u, v, visible, terms)
+    if not use_color:
+        terms[:, 5], terms[:, 6] = np.nan, 0
+    return u, v, visible, terms
+
+
+def verify(samples: PoseSamples, obs: Frame, boxes: torch.Tensor | None = None,
+           settings: VerificationSettings | None = None, compiled: bool = True) -> Verification:
+    """Verification of B poses (module docstring for the input contract).
+
+    Args:
+        samples: :class:`PoseSamples` of the B poses. obs: the frame.
+        boxes: [B, 4] detection boxes (x1, y1, x2, y2) of full estimates, or None (tracking).
+        settings: :class:`VerificationSettings`.
+        compiled: the terms by the compiled kernel (False: by numpy, its reference; the same to ~1e-15).
+
+    Returns:
+        :class:`Verification`; ``score`` = :func:`combined_score` of its terms.
+    """
+    s = settings or VerificationSettings()
+    dtype = samples.points.dtype
+    # numpy (or one compiled loop) inside: for a few thousand samples the per-operation cost of torch would
+    # dominate.
+    as64 = lambda x: x.numpy().astype(np.float64, copy=False)  # noqa: E731
+    points, valid = as64(samples.points), samples.valid.numpy()
+    colors = None if samples.colors is None else as64(samples.colors)
+    terms_of = _terms_compiled if compiled else _terms_numpy
+    u, v, visible, terms = terms_of(points, valid, colors, samples.has_color.numpy(), as64(samples.contour_points),
+                                    as64(samples.contour_dirs), samples.contour_valid.numpy(), obs.depth.numpy(),
+                                    obs.rgb.numpy(), obs.K.double().numpy(), s)
+    depth_score, measured, hidden, outline, n_contour, color, n_color = terms.T
     if boxes is not None:
         # Samples beyond the image border count at the border: an object cut by the border fills the
         # (clipped) box of its whole silhouette, as a detector's amodal box clipped to the image.
         H, W = obs.depth.shape
-        vis_box = masked_boxes(agreement.visible.numpy(), np.clip(u, 0, W - 1), np.clip(v, 0, H - 1))
+        vis_box = masked_boxes(visible, np.clip(u, 0, W - 1), np.clip(v, 0, H - 1))
         coverage = box_iou(vis_box, boxes.double().numpy())
     else:
         coverage = np.ones(len(points))
-    outline, n_contour = _outline_support(as64(samples.contour_points), as64(samples.contour_dirs),
-                                          samples.contour_valid.numpy(), obs.depth.numpy(), K, s)
-    colors = None if samples.colors is None else as64(samples.colors)
-    color, n_color = _color_similarity(points, colors, samples.has_color.numpy(), obs.rgb.numpy(), K, agree, s)
-    depth_score = agreement.score.numpy()
-    score = combined_score(depth_score, coverage, outline, color, hidden, s)
-    rank = ranking_key(depth_score, coverage, outline, color, hidden, s)
-    out = lambda x: torch.from_numpy(np.asarray(x, dtype=np.float64)).to(dtype)  # noqa: E731
-    return Verification(depth=out(depth_score), outline=out(outline), n_contour=torch.from_numpy(n_contour),
-                        color=out(color), n_color=torch.from_numpy(n_color), coverage=out(coverage),
+    score, rank = score_and_rank(depth_score, coverage, outline, color, hidden, s)
+    out = lambda x: torch.from_numpy(np.ascontiguousarray(x, dtype=np.float64)).to(dtype)  # noqa: E731
+    count = lambda x: torch.from_numpy(np.ascontiguousarray(x).astype(np.int64))  # noqa: E731
+    return Verification(depth=out(depth_score), outline=out(outline), n_contour=count(n_contour),
+                        color=out(color), n_color=count(n_color), coverage=out(coverage),
                         measured=out(measured), hidden=out(hidden), score=out(score),
-                        rank=out(rank), visible=agreement.visible)
+                        rank=out(rank), visible=torch.from_numpy(visible))

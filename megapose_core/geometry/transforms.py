@@ -24,6 +24,24 @@ def normalize_T(T: torch.Tensor) -> torch.Tensor:
     return make_T(R, T[..., :3, 3])
 
 
+def normalize_T_numpy(T: np.ndarray) -> np.ndarray:
+    """:func:`normalize_T` in numpy, float64 [..., 4, 4] → [..., 4, 4] (new array): for a few poses, the cost
+    of torch's per-operation overhead is most of the work."""
+    T = np.asarray(T, dtype=np.float64)
+    unit = lambda v: v / np.maximum(np.sqrt((v * v).sum(-1, keepdims=True)), 1e-8)  # noqa: E731  (rotations._EPS)
+
+    def cross(a, b):   # np.cross costs ~35 µs of axis handling for one pose
+        return np.stack((a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                         a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]), -1)
+    x = unit(T[..., :3, 0])
+    z = unit(cross(x, T[..., :3, 1]))
+    out = np.zeros_like(T)
+    out[..., :3, 0], out[..., :3, 1], out[..., :3, 2] = x, cross(z, x), z
+    out[..., :3, 3] = T[..., :3, 3]
+    out[..., 3, 3] = 1.0
+    return out
+
+
 def make_T(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """[..., 3, 3] rotation and [..., 3] translation → [..., 4, 4] transform."""
     T = torch.zeros(R.shape[:-2] + (4, 4), dtype=R.dtype, device=R.device)
