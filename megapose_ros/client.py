@@ -125,11 +125,13 @@ def pose_node_command(params: Mapping[str, Any], executable: str | Sequence[str]
 
 
 class PoseNodeProcess:
-    """The pose node as a child process; stdout and stderr go to `log_path` (a temporary file by default)."""
+    """The pose node as a child process; stdout and stderr go to `log_path` (a temporary file by default).
+    `command`: an argv of its own (e.g. the one a launch file builds) instead of `pose_node_command`'s."""
 
     def __init__(self, params: Mapping[str, Any], env: Mapping[str, str], executable=None,
-                 log_path: str | Path | None = None, cwd: str | Path | None = None, namespace: str = ""):
-        self.command = pose_node_command(params, executable, namespace)
+                 log_path: str | Path | None = None, cwd: str | Path | None = None, namespace: str = "",
+                 command: Sequence[str] | None = None):
+        self.command = list(command) if command is not None else pose_node_command(params, executable, namespace)
         if log_path is None:
             fd, log_path = tempfile.mkstemp(prefix="megapose_node_", suffix=".log")
             os.close(fd)

@@ -4,10 +4,10 @@ box of image 629, the bundled example (estimate + tracking), and its input error
 import json
 import shutil
 
-import cv2
 import numpy as np
 import pytest
 
+import bop_scenes
 from megapose_core.evaluation.pose_errors import mssd
 from megapose_core.evaluation.symmetries import symmetry_transformations
 from megapose_core.examples import bundled_example
@@ -27,23 +27,9 @@ def rotation_error_deg(R_a, R_b) -> float:
 @pytest.fixture(scope="module")
 def lmo_image3(lmo_dir):
     """(rgb, depth metres, K, [(label, visible box, TCO_gt [4, 4] metres, visib_fract)]) of LM-O image 3."""
-    scene = lmo_dir / "test" / "000002"
-    cam = json.loads((scene / "scene_camera.json").read_text())["3"]
-    gts = json.loads((scene / "scene_gt.json").read_text())["3"]
-    infos = json.loads((scene / "scene_gt_info.json").read_text())["3"]
-    rgb = cv2.imread(str(scene / "rgb" / "000003.png"))[:, :, ::-1].copy()
-    depth = cv2.imread(str(scene / "depth" / "000003.png"), cv2.IMREAD_UNCHANGED).astype(np.float32)
-    depth *= cam["depth_scale"] / 1000.0
-    objects = []
-    for g, info in zip(gts, infos):
-        x, y, w, h = info["bbox_visib"]
-        if w <= 0 or h <= 0:
-            continue
-        T = np.eye(4)
-        T[:3, :3] = np.asarray(g["cam_R_m2c"]).reshape(3, 3)
-        T[:3, 3] = np.asarray(g["cam_t_m2c"]) / 1000.0
-        objects.append((f"obj_{g['obj_id']:06d}", (x, y, x + w, y + h), T, info["visib_fract"]))
-    return rgb, depth, np.asarray(cam["cam_K"], dtype=np.float64).reshape(3, 3), objects
+    rgb, depth, K, objects = bop_scenes.lmo_image3(lmo_dir)
+    boxed = [o for o in objects if o.box_visib[2] > o.box_visib[0] and o.box_visib[3] > o.box_visib[1]]
+    return rgb, depth, K, [(o.label, o.box_visib, o.TCO, o.visib_fract) for o in boxed]
 
 
 @pytest.fixture(scope="module")
@@ -102,16 +88,7 @@ def test_lmo_image3_real_depth_beats_random_rotations(lmo_dir, lmo_image3, lmo_e
 
 def test_ycbv_629_cracker_box(shared_dir, tmp_path):
     root = shared_dir / "data" / "ycbv_scene50"
-    rgb = cv2.imread(str(root / "test/000050/rgb/000629.png"))[:, :, ::-1].copy()
-    cams = json.loads((root / "test/000050/scene_camera_transcribed.json").read_text())["629"]
-    depth = cv2.imread(str(root / "test/000050/depth/000629.png"), cv2.IMREAD_UNCHANGED).astype(np.float32)
-    depth *= cams["depth_scale"] / 1000.0
-    K = np.asarray(cams["cam_K"], dtype=np.float64).reshape(3, 3)
-    gt = next(g for g in json.loads((root / "test/000050/scene_gt_629_partial_transcribed.json").read_text())["629"]
-              if g["obj_id"] == 2)
-    T_gt = np.eye(4)
-    T_gt[:3, :3] = np.asarray(gt["cam_R_m2c"]).reshape(3, 3)
-    T_gt[:3, 3] = np.asarray(gt["cam_t_m2c"]) / 1000.0
+    rgb, depth, K, T_gt = bop_scenes.ycbv_image629(shared_dir)
     x, y, w, h = json.loads((root / "gt_as_in_happypose_ros_test_code.json").read_text()
                             )["poses_im629"]["ycbv-obj_000002"]["bbox_visib_xywh"]
     shutil.copy(root / "models_partial" / "obj_000002.ply", tmp_path)

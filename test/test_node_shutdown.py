@@ -7,7 +7,6 @@ from __future__ import annotations
 import os
 import random
 import signal
-import subprocess
 import time
 from pathlib import Path
 
@@ -16,27 +15,9 @@ import yaml
 
 from launch_stand_in import NODE_EXE, LaunchFile, node_command
 from megapose_core.examples import bundled_example
-from megapose_ros.client import PoseNodeClient, frame_messages, ros_process_env
+from megapose_ros.benchmarks.restarts import SHM, fast_dds_files
+from megapose_ros.client import PoseNodeClient, PoseNodeProcess, frame_messages, ros_process_env
 from megapose_ros.fastdds_profiles import profile_chosen_elsewhere
-
-SHM = Path("/dev/shm")
-
-
-def _start(cmd: list[str], env: dict, log_path: Path) -> subprocess.Popen:
-    log = open(log_path, "wb")
-    return subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
-
-
-def _stop(proc: subprocess.Popen, sig: int, timeout_s: float = 10.0) -> tuple[int | None, float]:
-    """Send `sig`; (exit code, seconds until the process ended). Killed if it hangs."""
-    t0 = time.monotonic()
-    proc.send_signal(sig)
-    try:
-        proc.wait(timeout_s)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-    return proc.returncode, time.monotonic() - t0
 
 
 @pytest.mark.timeout(240)
@@ -61,28 +42,23 @@ def test_launched_node_removes_its_collision_objects_when_stopped(monkeypatch, t
     # SIGINT: in the client's (shared-memory transport), as the other tests run it.
     env = ros_process_env(domain, local_transport=sig == signal.SIGINT)
     assert ("FASTRTPS_DEFAULT_PROFILES_FILE" in env) == (sig == signal.SIGINT) or profile_chosen_elsewhere(os.environ)
-    proc = _start(node_command(node, tmp_path), env, log_path)
     scene = []
-    try:
-        with PoseNodeClient(domain, reliable=True, use_depth=True) as client:
-            client.node.create_subscription(CollisionObject, "/collision_object", scene.append,
-                                            QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
-            assert client.wait_ready(90) == "ready", log_path.read_text()[-2000:]
-            assert client.wait_for(lambda: client.node.count_publishers("/collision_object") == 1, 10)
-            stamp = 1_700_000_000 * 1_000_000_000
-            client.publish(frame_messages(stamp, ex.frame_rgb(0), ex.K, boxes, ex.frame_depth(0), "camera_optical"))
-            result = client.wait_frame(stamp, 60)
-            assert result is not None and len(result.objects) == len(objects), log_path.read_text()[-2000:]
-            assert client.wait_for(lambda: len(scene) >= len(objects), 10), len(scene)
-            added = sorted(m.id for m in scene if m.operation == CollisionObject.ADD)
-            assert len(added) == len(objects) and len(scene) == len(objects)
-            code, elapsed = _stop(proc, sig)
-            assert client.wait_for(lambda: len(scene) >= 2 * len(objects), 5), [(m.operation, m.id) for m in scene]
-            removed = sorted(m.id for m in scene[len(objects):] if m.operation == CollisionObject.REMOVE)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    with PoseNodeProcess({}, env, command=node_command(node, tmp_path), log_path=log_path) as proc, \
+            PoseNodeClient(domain, reliable=True, use_depth=True) as client:
+        client.node.create_subscription(CollisionObject, "/collision_object", scene.append,
+                                        QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+        assert client.wait_ready(90) == "ready", log_path.read_text()[-2000:]
+        assert client.wait_for(lambda: client.node.count_publishers("/collision_object") == 1, 10)
+        stamp = 1_700_000_000 * 1_000_000_000
+        client.publish(frame_messages(stamp, ex.frame_rgb(0), ex.K, boxes, ex.frame_depth(0), "camera_optical"))
+        result = client.wait_frame(stamp, 60)
+        assert result is not None and len(result.objects) == len(objects), log_path.read_text()[-2000:]
+        assert client.wait_for(lambda: len(scene) >= len(objects), 10), len(scene)
+        added = sorted(m.id for m in scene if m.operation == CollisionObject.ADD)
+        assert len(added) == len(objects) and len(scene) == len(objects)
+        code, elapsed = proc.stop(sig)
+        assert client.wait_for(lambda: len(scene) >= 2 * len(objects), 5), [(m.operation, m.id) for m in scene]
+        removed = sorted(m.id for m in scene[len(objects):] if m.operation == CollisionObject.REMOVE)
     log = log_path.read_text()
     assert removed == added, (removed, added, log[-2000:])
     assert code == 0 and elapsed < 2.0, (code, elapsed, log[-2000:])
@@ -103,10 +79,6 @@ def test_node_profile_only_where_the_user_has_none(tmp_path):
         assert use_node_profile(env) is False and env == mine
 
 
-def _fast_dds_files() -> set[str]:
-    return {p.name for p in SHM.iterdir() if "fastrtps" in p.name or "fastdds" in p.name}
-
-
 @pytest.mark.timeout(240)
 @pytest.mark.skipif(not SHM.is_dir(), reason="no /dev/shm here")
 def test_ten_restarts_leave_no_shared_memory_behind(monkeypatch, tmp_path):
@@ -116,22 +88,17 @@ def test_ten_restarts_leave_no_shared_memory_behind(monkeypatch, tmp_path):
     node = LaunchFile(monkeypatch).node(meshes_dir=str(tmp_path / "none"))   # up at once, then reports failed
     cmd = node_command(node, tmp_path)
     env = ros_process_env(random.randint(100, 199))
-    before = _fast_dds_files()
+    before = set(fast_dds_files())
     during = []
     for i in range(10):
         log_path = tmp_path / f"node_{i}.log"
-        proc = _start(cmd, env, log_path)
-        try:
+        with PoseNodeProcess({}, env, command=cmd, log_path=log_path) as proc:
             deadline = time.monotonic() + 60
-            while "estimator setup failed" not in log_path.read_text() and time.monotonic() < deadline:
+            while "estimator setup failed" not in proc.log_text() and time.monotonic() < deadline:
                 time.sleep(0.1)
-            during.append(len(_fast_dds_files() - before))
-            code, elapsed = _stop(proc, signal.SIGINT if i % 2 == 0 else signal.SIGTERM)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+            during.append(len(set(fast_dds_files()) - before))
+            code, elapsed = proc.stop(signal.SIGINT if i % 2 == 0 else signal.SIGTERM)
         assert code == 0 and elapsed < 2.0, (i, code, elapsed, log_path.read_text()[-1500:])
-    after = _fast_dds_files()
+    after = set(fast_dds_files())
     assert min(during) > 0   # each node did have segments of its own while it ran
     assert len(after) <= len(before), sorted(after - before)

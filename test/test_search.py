@@ -7,42 +7,15 @@ import json
 import os
 import shutil
 
-import cv2
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
 
+from bop_scenes import adds_over_diameter, lmo_image3, ycbv_image629
 from megapose_core.cli.evaluate import main as eval_main
-from megapose_core.evaluation.bop_io import read_ply_vertices
 from megapose_core.examples import bundled_example
 from megapose_core.estimators import create_estimator
 
 SCORE_THRESHOLD = 0.3
-
-
-def _lmo_frame(lmo_dir):
-    scene = lmo_dir / "test" / "000002"
-    cam = json.loads((scene / "scene_camera.json").read_text())["3"]
-    rgb = cv2.imread(str(scene / "rgb" / "000003.png"))[:, :, ::-1].copy()
-    depth = cv2.imread(str(scene / "depth" / "000003.png"), cv2.IMREAD_UNCHANGED).astype(np.float32)
-    return rgb, depth * cam["depth_scale"] / 1000.0, np.asarray(cam["cam_K"], dtype=np.float64).reshape(3, 3)
-
-
-def _lmo_gt(lmo_dir) -> dict:
-    out = {}
-    for g in json.loads((lmo_dir / "test" / "000002" / "scene_gt.json").read_text())["3"]:
-        T = np.eye(4)
-        T[:3, :3] = np.reshape(g["cam_R_m2c"], (3, 3))
-        T[:3, 3] = np.asarray(g["cam_t_m2c"]) / 1000.0
-        out[g["obj_id"]] = T
-    return out
-
-
-def _adds_over_diameter(lmo_dir, obj_id: int, T, T_gt) -> float:
-    info = json.loads((lmo_dir / "models_eval" / "models_info.json").read_text())[str(obj_id)]
-    pts = read_ply_vertices(lmo_dir / "models_eval" / f"obj_{obj_id:06d}.ply") / 1000.0
-    dist = cKDTree(pts @ T_gt[:3, :3].T + T_gt[:3, 3]).query(pts @ T[:3, :3].T + T[:3, 3])[0]
-    return float(dist.mean() / (info["diameter"] / 1000.0))
 
 
 @pytest.mark.timeout(300)
@@ -55,14 +28,14 @@ def test_lmo_image3_without_detections(tmp_path, lmo_dir, capsys):
     assert rc == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     print(summary)
-    gt = _lmo_gt(lmo_dir)
+    gt = {o.obj_id: o.TCO for o in lmo_image3(lmo_dir)[3]}
     rows = list(csv.DictReader(open(out / "results.csv")))
     errors = {}
     for row in rows:
         T = np.eye(4)
         T[:3, :3] = np.asarray(row["R"].split(), dtype=np.float64).reshape(3, 3)
         T[:3, 3] = np.asarray(row["t"].split(), dtype=np.float64) / 1000.0
-        errors[int(row["obj_id"])] = (_adds_over_diameter(lmo_dir, int(row["obj_id"]), T, gt[int(row["obj_id"])]),
+        errors[int(row["obj_id"])] = (adds_over_diameter(lmo_dir, int(row["obj_id"]), T, gt[int(row["obj_id"])]),
                                       float(row["score"]))
     print(errors)
     assert all(score >= SCORE_THRESHOLD for _, score in errors.values())
@@ -79,32 +52,25 @@ def test_a_mesh_that_is_not_in_the_scene_is_not_found(tmp_path, lmo_dir, shared_
         os.symlink(f, meshes / f.name)
     shutil.copy(shared_dir / "data" / "ycbv_scene50" / "models_partial" / "obj_000002.ply", meshes / "ycbv_cracker_box.ply")
     est = create_estimator(meshes, model="geometric", use_depth=True)
-    rgb, depth, K = _lmo_frame(lmo_dir)
+    rgb, depth, K, objects = lmo_image3(lmo_dir)
     found = est.search(rgb, K, depth)
     print([(p.label, round(p.score, 3)) for p in found.poses], found.timings)
     assert "ycbv_cracker_box" not in [p.label for p in found.poses]
     assert max((p.score for p in found.proposals if p.label == "ycbv_cracker_box" and p.accepted), default=0) == 0
     assert len(found.poses) >= 6
-    gt = _lmo_gt(lmo_dir)
-    assert all(_adds_over_diameter(lmo_dir, int(p.label[4:]), p.TCO, gt[int(p.label[4:])]) < 0.1 for p in found.poses)
+    gt = {o.obj_id: o.TCO for o in objects}
+    assert all(adds_over_diameter(lmo_dir, int(p.label[4:]), p.TCO, gt[int(p.label[4:])]) < 0.1 for p in found.poses)
 
 
 @pytest.mark.timeout(120)
 def test_ycbv_629_cracker_box_found_without_a_detection(tmp_path, shared_dir):
-    root = shared_dir / "data" / "ycbv_scene50"
-    rgb = cv2.imread(str(root / "test/000050/rgb/000629.png"))[:, :, ::-1].copy()
-    cam = json.loads((root / "test/000050/scene_camera_transcribed.json").read_text())["629"]
-    depth = cv2.imread(str(root / "test/000050/depth/000629.png"), cv2.IMREAD_UNCHANGED).astype(np.float32)
-    depth *= cam["depth_scale"] / 1000.0
-    K = np.asarray(cam["cam_K"], dtype=np.float64).reshape(3, 3)
-    g = next(g for g in json.loads((root / "test/000050/scene_gt_629_partial_transcribed.json").read_text())["629"]
-             if g["obj_id"] == 2)
-    shutil.copy(root / "models_partial" / "obj_000002.ply", tmp_path)
+    rgb, depth, K, T_gt = ycbv_image629(shared_dir)
+    shutil.copy(shared_dir / "data" / "ycbv_scene50" / "models_partial" / "obj_000002.ply", tmp_path)
     est = create_estimator(tmp_path, model="geometric", use_depth=True)
     found = est.search(rgb, K, depth)
     assert [p.label for p in found.poses] == ["obj_000002"]
     assert found.poses[0].score >= SCORE_THRESHOLD
-    assert 1000 * np.linalg.norm(found.poses[0].TCO[:3, 3] - np.asarray(g["cam_t_m2c"]) / 1000.0) < 10
+    assert 1000 * np.linalg.norm(found.poses[0].TCO[:3, 3] - T_gt[:3, 3]) < 10
 
 
 @pytest.mark.timeout(120)

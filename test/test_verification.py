@@ -12,9 +12,8 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from scipy.spatial import cKDTree
 
-from megapose_core.evaluation.bop_io import read_ply_vertices
+import bop_scenes
 from megapose_core.estimation.results import Detection
 from megapose_core.estimators import create_estimator
 from megapose_core.geometric.pose_samples import samples_from_view_points
@@ -224,33 +223,14 @@ def test_a_box_beside_neighbours_at_its_depth_keeps_its_score_at_its_right_pose(
 # -- LM-O image 3 -------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def lmo_image3(lmo_dir):
-    scene = lmo_dir / "test" / "000002"
-    cam = json.loads((scene / "scene_camera.json").read_text())["3"]
-    rgb = cv2.imread(str(scene / "rgb" / "000003.png"))[:, :, ::-1].copy()
-    depth = cv2.imread(str(scene / "depth" / "000003.png"), cv2.IMREAD_UNCHANGED).astype(np.float32)
-    depth *= cam["depth_scale"] / 1000.0
-    gt = {}
-    for g, info in zip(json.loads((scene / "scene_gt.json").read_text())["3"],
-                       json.loads((scene / "scene_gt_info.json").read_text())["3"]):
-        T = np.eye(4)
-        T[:3, :3] = np.asarray(g["cam_R_m2c"]).reshape(3, 3)
-        T[:3, 3] = np.asarray(g["cam_t_m2c"]) / 1000.0
-        x, y, w, h = info["bbox_visib"]
-        gt[f"obj_{g['obj_id']:06d}"] = (T, (x, y, x + w, y + h))
-    return rgb, depth, np.asarray(cam["cam_K"], dtype=np.float64).reshape(3, 3), gt
+    """(rgb, depth metres, K, label -> (TCO_gt [4, 4], visible box)) of LM-O image 3."""
+    rgb, depth, K, objects = bop_scenes.lmo_image3(lmo_dir)
+    return rgb, depth, K, {o.label: (o.TCO, o.box_visib) for o in objects}
 
 
 @pytest.fixture(scope="module")
 def lmo_estimator(lmo_dir):
     return create_estimator(lmo_dir / "models", model="geometric", use_depth=True)
-
-
-def _adds_over_diameter(lmo_dir, label, T, T_gt) -> float:
-    """Symmetric ADD (mean distance to the nearest GT-posed model point) / object diameter."""
-    info = json.loads((lmo_dir / "models_eval" / "models_info.json").read_text())[str(int(label.split("_")[1]))]
-    pts = read_ply_vertices(lmo_dir / "models_eval" / f"{label}.ply") / 1000.0
-    dist = cKDTree(pts @ T_gt[:3, :3].T + T_gt[:3, 3]).query(pts @ T[:3, :3].T + T[:3, 3])[0]
-    return float(dist.mean() / (info["diameter"] / 1000.0))
 
 
 @pytest.fixture(scope="module")
@@ -267,7 +247,7 @@ def lmo_scored(lmo_dir, lmo_image3, lmo_estimator):
         if not r.ok:
             out.append((name, label, False, 0.0, None))
             continue
-        right = _adds_over_diameter(lmo_dir, label, r.TCO, gt[label][0]) < 0.1
+        right = bop_scenes.adds_over_diameter(lmo_dir, int(label[4:]), r.TCO, gt[label][0]) < 0.1
         out.append((name, label, right, r.score, r.verification))
     for row in out:
         print(row[:4], {k: round(v, 2) for k, v in (row[4] or {}).items()})

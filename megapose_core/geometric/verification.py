@@ -150,8 +150,7 @@ def combined_score(depth: np.ndarray, coverage: np.ndarray, outline: np.ndarray,
                    hidden: np.ndarray, s: "VerificationSettings") -> np.ndarray:
     """[B] score in [0, 1] of the terms [B] (``color`` NaN: ``color_neutral``): a logistic combination in
     which a weak term costs a bounded amount and strong others can make up for it (``weights``)."""
-    return 1.0 / (1.0 + np.exp(-(combination_features(depth, coverage, outline, color, hidden, s) @ np.asarray(
-        s.weights[1:]) + s.weights[0])))
+    return score_and_rank(depth, coverage, outline, color, hidden, s)[0]
 
 
 def combination_features(depth, coverage, outline, color, hidden, s: "VerificationSettings",
@@ -165,16 +164,12 @@ def combination_features(depth, coverage, outline, color, hidden, s: "Verificati
                      part(outline, s.outline_full), part(color, s.color_full), -np.asarray(hidden, dtype=np.float64)), -1)
 
 
-def ranking_key(depth, coverage, outline, color, hidden, s: "VerificationSettings") -> np.ndarray:
-    """[B] the combination's logit without the saturation: what orders poses of one detection (above
-    ``outline_full`` a better outline, above ``color_full`` better colours still tell a right pose from a
-    turned one, although both are confirmed)."""
-    return combination_features(depth, coverage, outline, color, hidden, s, saturate=False) @ np.asarray(s.weights[1:])
-
-
 def score_and_rank(depth, coverage, outline, color, hidden, s: "VerificationSettings") -> tuple[np.ndarray, np.ndarray]:
-    """(:func:`combined_score`, :func:`ranking_key`) [B] of the terms [B], the features computed once
-    (√min(x, 1) = min(√x, 1): the saturated features are the unsaturated ones capped)."""
+    """(score, rank) [B] of the terms [B]. ``score``: :func:`combined_score`. ``rank``: the combination's logit
+    without the saturation, what orders poses of one detection (above ``outline_full`` a better outline,
+    above ``color_full`` better colours still tell a right pose from a turned one, although both are
+    confirmed). The features are computed once: √min(x, 1) = min(√x, 1), the saturated features are the
+    unsaturated ones capped."""
     features = combination_features(depth, coverage, outline, color, hidden, s, saturate=False)
     w = np.asarray(s.weights[1:])
     rank = features @ w
@@ -189,7 +184,7 @@ class Verification:
     samples); ``coverage`` IoU of the visible surface's box with the detection box (1 without boxes);
     ``measured`` fraction of the valid surface samples with an observed depth; ``hidden`` fraction of the
     measured samples behind an observed surface inside the box of the visible ones; ``score`` the combined
-    calibrated score in [0, 1]; ``rank`` (:func:`ranking_key`) orders poses of one object; ``visible``
+    calibrated score in [0, 1]; ``rank`` (:func:`score_and_rank`) orders poses of one object; ``visible``
     [B, N] bool surface samples not occluded."""
 
     depth: torch.Tensor
